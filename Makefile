@@ -1,0 +1,43 @@
+# Two commands set up a fresh machine: `make demo` and `make test`.
+# Each creates .venv when it is missing or older than pyproject.toml.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+# The CPU wheel of torch; plain `torch` would pull a multi-GB CUDA build.
+TORCH := torch==2.13.0
+OUT ?= out
+
+.PHONY: demo test lint typecheck pytest bench clean
+
+$(VENV)/.stamp-demo: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q $(TORCH)
+	$(PIP) install -q -e '.[qp,plot,learning]'
+	touch $@
+
+$(VENV)/.stamp-dev: pyproject.toml $(VENV)/.stamp-demo
+	$(PIP) install -q -e '.[qp,plot,learning,dev]'
+	touch $@
+
+demo: $(VENV)/.stamp-demo
+	$(VENV)/bin/safefilter demo --out $(OUT)/demo
+
+lint: $(VENV)/.stamp-dev
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+typecheck: $(VENV)/.stamp-dev
+	$(VENV)/bin/mypy solvers safefilter learning verification
+
+pytest: $(VENV)/.stamp-dev
+	$(PY) -m pytest
+
+test: lint typecheck pytest
+
+bench: $(VENV)/.stamp-dev
+	$(PY) bench/run.py --out $(OUT)/bench
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,76 @@
+"""safefilter: provably safe inputs for unknown nonlinear systems with input constraints.
+
+Neural integral control barrier functions (Zinage, Chandra & Bakolas, L4DC
+2024): ``u̇ = φ(x,u) + v`` with v the minimum-norm correction that keeps an
+ICBF h(x, u) ≥ 0 (h ≥ 0 is safe). Importing this package loads neither torch
+nor casadi.
+"""
+
+from __future__ import annotations
+
+from solvers.exceptions import (
+    InfeasibleError,
+    ProblemError,
+    SafeFilterError,
+    SolverError,
+    SolverNotFoundError,
+)
+
+from .cbf import cbf_row
+from .class_k import CubicClassK, LinearClassK
+from .filter import FilterResult, ICBFFilter
+from .icbf import p_q, soft_min
+from .integral_law import SimpleTrackingLaw, TrackingLaw, policy_jacobian
+from .integrators import euler_step, rk4_step
+from .protocols import Barrier, BarrierRows, ClassK, Dynamics, IntegralLaw, Policy
+from .sets import Ball, Box
+from .simulation import Metrics, Trajectory, simulate, trajectory_metrics
+from .systems import (
+    AdaptiveCruiseControl,
+    DoubleIntegrator,
+    Obstacles,
+    Vehicle,
+    VehicleBarrier,
+    VehicleGoToGoal,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AdaptiveCruiseControl",
+    "Ball",
+    "Barrier",
+    "BarrierRows",
+    "Box",
+    "ClassK",
+    "CubicClassK",
+    "DoubleIntegrator",
+    "Dynamics",
+    "FilterResult",
+    "ICBFFilter",
+    "InfeasibleError",
+    "IntegralLaw",
+    "LinearClassK",
+    "Metrics",
+    "Obstacles",
+    "Policy",
+    "ProblemError",
+    "SafeFilterError",
+    "SimpleTrackingLaw",
+    "SolverError",
+    "SolverNotFoundError",
+    "TrackingLaw",
+    "Trajectory",
+    "Vehicle",
+    "VehicleBarrier",
+    "VehicleGoToGoal",
+    "__version__",
+    "cbf_row",
+    "euler_step",
+    "p_q",
+    "policy_jacobian",
+    "rk4_step",
+    "simulate",
+    "soft_min",
+    "trajectory_metrics",
+]

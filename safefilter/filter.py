@@ -1,0 +1,268 @@
+"""The ICBF safety filter: from (x, u) to a safe next input (DESIGN §1–2).
+
+Each step computes the barrier rows at (x, u), forms ``p = (∂h/∂u)ᵀ`` and
+``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))``, solves::
+
+    v* = argmin ‖v‖²  s.t.  pᵀv ≥ q  (+ bounds, slack; solvers.ICBFProblem)
+
+and updates the input by the integral law with zero-order hold::
+
+    u ← u + Δt (φ(x, u) + v*)              input_update="integral" (default)
+    u ← π(x) + Δt v*(x, π(x))              input_update="paper" (eq. u_safe_neural)
+
+``mode="closed_form"`` combines k rows by the soft-min and uses
+``v* = max(q,0)/‖p‖² · p``; ``mode="qp"`` keeps every row and solves the
+explicit QP with any back-end. The filter never returns NaN: a model that
+returns non-finite values, or a failed solve, yields the documented fallback
+(solvers.fallback; v = 0 when the model itself is non-finite) and says so.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from solvers import ICBFProblem, ICBFSolution, Status, get_backend
+from solvers import solve as solve_qp
+from solvers._validate import as_bound_array
+from solvers.closed_form import P_NORM_EPS
+from solvers.exceptions import ProblemError
+
+from .class_k import as_class_k
+from .icbf import p_q, soft_min
+from .protocols import BarrierRows
+
+__all__ = ["ICBFFilter", "FilterResult"]
+
+MODES = ("qp", "closed_form")
+INPUT_UPDATES = ("integral", "paper")
+
+
+@dataclass(frozen=True, eq=False)
+class FilterResult:
+    """One filter step.
+
+    ``u_next`` (m,) the next input; ``v`` (m,) the correction; ``h`` (k,) the
+    barrier rows at (x, u) (≥ 0 safe); ``p`` (k', m) and ``q`` (k',) the QP rows
+    (k' = 1 after the soft-min); ``phi`` (m,); ``solution`` the solver's record;
+    ``compute_time`` seconds for the whole step.
+    """
+
+    u_next: np.ndarray
+    v: np.ndarray
+    h: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    phi: np.ndarray
+    solution: ICBFSolution
+    compute_time: float
+
+    @property
+    def status(self) -> Status:
+        """The solve's status (see solvers.Status)."""
+        return self.solution.status
+
+    @property
+    def fallback(self) -> bool:
+        """True when v is the fallback, not the QP's solution."""
+        return self.solution.fallback
+
+
+class ICBFFilter:
+    """Safety filter for ``ẋ = F(x,u)``, ``u̇ = φ(x,u) + v`` with an ICBF h(x,u).
+
+    Parameters
+    ----------
+    dynamics : callable F(x (n,), u (m,)) -> (n,)
+    barrier : object with ``rows(x, u) -> BarrierRows`` (h ≥ 0 safe)
+    law : callable φ(x, u, f) -> (m,); a TrackingLaw for the paper mode
+    dt : float
+        Control period Δt (s).
+    gamma : float or callable
+        Extended class-K∞ γ; a float γ₀ means ``γ(h) = γ₀ h`` (1/s).
+    mode : {"qp", "closed_form"}
+    solver : str or None
+        QP back-end (``solvers.available_solvers()``); None is the default.
+    input_update : {"integral", "paper"}
+    v_lb, v_ub, u_lb, u_ub : (m,) arrays or None
+        Rate bounds on v and bounds on the next input (QP mode only).
+    soft : bool array (k,) or None
+        Barrier rows that may be relaxed with a slack (QP mode only).
+    slack_weight : float
+        ρ, the slack penalty.
+    slack_mode : {"exact", "penalty"}
+        See solvers.ICBFProblem.
+    beta : float
+        Soft-min sharpness for the closed-form mode (1/units of h).
+    solver_options : dict
+        Passed to the back-end.
+    """
+
+    def __init__(
+        self,
+        dynamics: Any,
+        barrier: Any,
+        law: Any,
+        *,
+        dt: float,
+        gamma: Any = 1.0,
+        mode: str = "qp",
+        solver: str | None = None,
+        input_update: str = "integral",
+        v_lb: Any = None,
+        v_ub: Any = None,
+        u_lb: Any = None,
+        u_ub: Any = None,
+        soft: Any = None,
+        slack_weight: float = 1e4,
+        slack_mode: str = "exact",
+        beta: float = 15.0,
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise ProblemError(f"mode must be one of {MODES}, got {mode!r}")
+        if input_update not in INPUT_UPDATES:
+            raise ProblemError(f"input_update must be one of {INPUT_UPDATES}, got {input_update!r}")
+        dt = float(dt)
+        if not math.isfinite(dt) or dt <= 0:
+            raise ProblemError(f"dt must be a finite positive float (seconds), got {dt}")
+        if not math.isfinite(beta) or beta <= 0:
+            raise ProblemError(f"beta must be a finite positive float, got {beta}")
+        if not math.isfinite(slack_weight) or slack_weight <= 0:
+            raise ProblemError(f"slack_weight must be a finite positive float, got {slack_weight}")
+        if slack_mode not in ("exact", "penalty"):
+            raise ProblemError(f"slack_mode must be 'exact' or 'penalty', got {slack_mode!r}")
+        bounded = any(b is not None for b in (v_lb, v_ub, u_lb, u_ub)) or soft is not None
+        if mode == "closed_form" and bounded:
+            raise ProblemError(
+                "mode='closed_form' takes no bounds or soft rows (the closed form ignores them); "
+                "use mode='qp', or encode the input set as a barrier row"
+            )
+        if input_update == "paper" and not hasattr(law, "policy"):
+            raise ProblemError("input_update='paper' needs a law with a .policy (a TrackingLaw)")
+        if mode == "qp":
+            get_backend(solver if solver is not None else "osqp_direct")  # fail early
+        self.dynamics = dynamics
+        self.barrier = barrier
+        self.law = law
+        self.dt = dt
+        self.gamma = as_class_k(gamma)
+        self.mode = mode
+        self.solver = solver
+        self.input_update = input_update
+        self.beta = float(beta)
+        self.slack_weight = float(slack_weight)
+        self.slack_mode = slack_mode
+        self.solver_options = dict(solver_options or {})
+        self._bounds_in = (v_lb, v_ub, u_lb, u_ub)
+        self._soft_in = soft
+        self._m: int | None = None
+
+    # ------------------------------------------------------------------ setup
+    def _bind(self, x: np.ndarray, u: np.ndarray, rows: BarrierRows) -> None:
+        """Check the user's models once, at the first point, and fix the shapes."""
+        n, m = x.size, u.size
+        k = rows.h.shape[0] if rows.h.ndim == 1 else -1
+        if k <= 0 or rows.dh_dx.shape != (k, n) or rows.dh_du.shape != (k, m):
+            raise ProblemError(
+                f"barrier.rows must give h (k,), dh_dx (k, {n}), dh_du (k, {m}); got "
+                f"{rows.h.shape}, {rows.dh_dx.shape}, {rows.dh_du.shape}"
+            )
+        f = np.asarray(self.dynamics(x, u))
+        if f.shape != (n,):
+            raise ProblemError(f"dynamics must return shape ({n},), got {f.shape}")
+        phi = np.asarray(self.law(x, u, f))
+        if phi.shape != (m,):
+            raise ProblemError(f"law must return shape ({m},), got {phi.shape}")
+        v_lb, v_ub, u_lb, u_ub = self._bounds_in
+        self._v_lb = as_bound_array("v_lb", v_lb, m, -np.inf)
+        self._v_ub = as_bound_array("v_ub", v_ub, m, np.inf)
+        self._u_lb = as_bound_array("u_lb", u_lb, m, -np.inf)
+        self._u_ub = as_bound_array("u_ub", u_ub, m, np.inf)
+        if np.any(self._v_lb > self._v_ub) or np.any(self._u_lb > self._u_ub):
+            raise ProblemError("empty bounds: need v_lb <= v_ub and u_lb <= u_ub")
+        self._has_u_bounds = bool(np.any(np.isfinite(self._u_lb)) or np.any(np.isfinite(self._u_ub)))
+        soft = self._soft_in
+        if soft is None:
+            self._soft = np.zeros(k, dtype=bool)
+        else:
+            s = np.asarray(soft, dtype=bool)
+            self._soft = np.full(k, bool(s)) if s.ndim == 0 else s
+            if self._soft.shape != (k,):
+                raise ProblemError(f"soft must have shape ({k},), got {self._soft.shape}")
+        self._n, self._m, self._k = n, m, k
+
+    # ------------------------------------------------------------------- step
+    def step(self, x: Any, u: Any) -> tuple[np.ndarray, FilterResult]:
+        """The safe next input for state x (n,) and current input u (m,)."""
+        start = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        if self.input_update == "paper":
+            u = np.asarray(self.law.policy(x), dtype=float)
+        rows = self.barrier.rows(x, u)
+        if self._m is None:
+            if x.ndim != 1 or u.ndim != 1:
+                raise ProblemError(f"x and u must be 1-D, got shapes {x.shape}, {u.shape}")
+            self._bind(x, u, rows)
+        elif x.shape != (self._n,) or u.shape != (self._m,):
+            raise ProblemError(
+                f"x must have shape ({self._n},) and u ({self._m},), got {x.shape}, {u.shape}"
+            )
+        f = self.dynamics(x, u)
+        phi = self.law(x, u, f)
+        if self.mode == "closed_form":
+            rows = soft_min(rows, self.beta)
+        p, q = p_q(rows, f, phi, self.gamma)
+        if not math.isfinite(float(q.sum() + p.sum() + phi.sum())):
+            sol = self._non_finite(p.shape[0])
+            phi = np.where(np.isfinite(phi), phi, 0.0)
+        elif self.mode == "closed_form":
+            sol = self._closed_form(p[0], float(q[0]))
+        else:
+            lower, upper = self._v_lb, self._v_ub
+            if self._has_u_bounds:
+                lower = np.maximum(lower, (self._u_lb - u) / self.dt - phi)
+                upper = np.minimum(upper, (self._u_ub - u) / self.dt - phi)
+            prob = ICBFProblem.trusted(
+                p, q, self._soft, lower, upper, self.slack_weight, self.slack_mode
+            )
+            sol = solve_qp(prob, self.solver, **self.solver_options)
+        v = sol.v
+        if self.input_update == "paper":
+            u_next = u + self.dt * v
+        else:
+            u_next = u + self.dt * (phi + v)
+        if not math.isfinite(float(u_next.sum())):
+            u_next = u.copy()
+        elapsed = time.perf_counter() - start
+        return u_next, FilterResult(u_next, v, rows.h, p, q, phi, sol, elapsed)
+
+    __call__ = step
+
+    def _closed_form(self, p: np.ndarray, q: float) -> ICBFSolution:
+        t0 = time.perf_counter()
+        pp = float(p @ p)
+        if q <= 0.0:
+            v, status, msg = np.zeros_like(p), Status.SOLVED, ""
+        elif pp <= P_NORM_EPS:
+            v, status = np.zeros_like(p), Status.INFEASIBLE
+            msg = "‖p‖ ≈ 0 and q > 0: no v satisfies the row; fallback v = 0"
+        else:
+            v, status, msg = p * (q / pp), Status.SOLVED, ""
+        active = (0,) if (q > 0.0 and status is Status.SOLVED) else ()
+        return ICBFSolution(
+            v, np.zeros(1), status, active, "closed_form", time.perf_counter() - t0,
+            np.zeros(p.size, dtype=bool), msg,
+        )
+
+    def _non_finite(self, k: int) -> ICBFSolution:
+        m = self._m or 0
+        return ICBFSolution(
+            np.zeros(m), np.zeros(k), Status.SOLVER_FAILED, (), "none", 0.0,
+            np.zeros(m, dtype=bool), "model returned non-finite h, F, φ or gradients; v = 0",
+        )

@@ -1,0 +1,157 @@
+"""Closed-loop simulation of a controller on a position-goal system (DESIGN §5).
+
+A controller is any callable ``(x, u) -> (u_next, info)`` — ``ICBFFilter.step``
+fits, and so does an NMPC or a baseline wrapped the same way. The plant is
+integrated with RK4 under zero-order hold of the input; controller time and
+plant time are measured apart.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from solvers.exceptions import ProblemError
+
+from .integrators import rk4_step
+
+__all__ = ["Trajectory", "Metrics", "simulate", "trajectory_metrics"]
+
+Controller = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, Any]]
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """States (K+1, n), inputs applied (K, m), times (K+1,) s, and per-step records."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    times: np.ndarray
+    controller_times: np.ndarray
+    plant_time: float
+    statuses: list[str] = field(default_factory=list)
+    reached_step: int | None = None
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """DESIGN §5's per-trajectory metrics.
+
+    ``cost`` J = Σ_k x_kᵀQx_k + u_kᵀRu_k up to the goal (or the horizon);
+    ``collisions`` steps with a position inside an obstacle; ``input_violations``
+    steps with u outside U (tolerance 1e-9); ``min_clearance`` (m);
+    ``controller_time`` and ``plant_time`` in seconds; ``fallbacks`` steps whose
+    solve fell back; ``status_counts`` per solver status.
+    """
+
+    success: bool
+    time_to_goal: float | None
+    cost: float
+    collisions: int
+    input_violations: int
+    min_clearance: float
+    controller_time: float
+    plant_time: float
+    fallbacks: int
+    status_counts: dict[str, int]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-dict view (JSON-friendly)."""
+        return dict(self.__dict__)
+
+
+def simulate(
+    system: Any,
+    controller: Controller,
+    x0: Any,
+    u0: Any = None,
+    *,
+    horizon: float = 10.0,
+    dt: float = 0.1,
+    goal_tolerance: float = 0.05,
+    stop_at_goal: bool = True,
+    substeps: int = 1,
+) -> Trajectory:
+    """Run the closed loop from ``x0`` for ``horizon`` seconds at control period ``dt``.
+
+    ``controller(x, u)`` gets the state and the input applied last step and
+    returns the next input (applied over the coming step). ``u0`` defaults to
+    zero, which lies in U for every system here. The plant takes ``substeps``
+    RK4 steps per control period.
+    """
+    x = np.asarray(x0, dtype=float).copy()
+    if x.shape != (system.state_dim,):
+        raise ProblemError(f"x0 must have shape ({system.state_dim},), got {x.shape}")
+    u = np.zeros(system.input_dim) if u0 is None else np.asarray(u0, dtype=float).copy()
+    if u.shape != (system.input_dim,):
+        raise ProblemError(f"u0 must have shape ({system.input_dim},), got {u.shape}")
+    steps = int(round(horizon / dt))
+    states, inputs, ctrl_times, statuses = [x.copy()], [], [], []
+    plant = 0.0
+    reached = None
+    goal = np.asarray(system.goal, dtype=float)
+    h = dt / substeps
+    for k in range(steps):
+        t0 = time.perf_counter()
+        u_next, info = controller(x, u)
+        ctrl_times.append(time.perf_counter() - t0)
+        status = getattr(info, "status", None)
+        statuses.append("" if status is None else str(status))
+        u = np.asarray(u_next, dtype=float)
+        t1 = time.perf_counter()
+        for _ in range(substeps):
+            x = rk4_step(system.dynamics, x, u, h)
+        plant += time.perf_counter() - t1
+        states.append(x.copy())
+        inputs.append(u.copy())
+        if np.linalg.norm(system.position(x) - goal) <= goal_tolerance:
+            reached = k + 1
+            if stop_at_goal:
+                break
+    n_steps = len(inputs)
+    return Trajectory(
+        states=np.array(states),
+        inputs=np.array(inputs).reshape(n_steps, system.input_dim),
+        times=dt * np.arange(n_steps + 1),
+        controller_times=np.array(ctrl_times),
+        plant_time=plant,
+        statuses=statuses,
+        reached_step=reached,
+    )
+
+
+def trajectory_metrics(
+    system: Any,
+    traj: Trajectory,
+    Q: Any = None,
+    R: Any = 0.1,
+    input_tolerance: float = 1e-9,
+) -> Metrics:
+    """Metrics of one trajectory; Q defaults to I, R to 0.1·I (DESIGN §5)."""
+    n, m = system.state_dim, system.input_dim
+    Qm = np.eye(n) if Q is None else np.broadcast_to(np.asarray(Q, dtype=float), (n, n)) if np.ndim(Q) == 2 else float(Q) * np.eye(n)
+    Rm = np.asarray(R, dtype=float) * np.eye(m) if np.ndim(R) == 0 else np.asarray(R, dtype=float)
+    end = traj.reached_step if traj.reached_step is not None else len(traj.inputs)
+    xs, us = traj.states[:end], traj.inputs[:end]
+    cost = float(np.einsum("ki,ij,kj->", xs, Qm, xs) + np.einsum("ki,ij,kj->", us, Rm, us))
+    clearance = system.obstacles.clearance(system.position(traj.states))
+    in_u = system.input_set.margin(traj.inputs) >= -input_tolerance if len(traj.inputs) else np.ones(0, bool)
+    counts = Counter(traj.statuses)
+    fallback_names = {"infeasible", "solver-failed", "fallback"}
+    return Metrics(
+        success=traj.reached_step is not None,
+        time_to_goal=None if traj.reached_step is None else float(traj.times[traj.reached_step]),
+        cost=cost,
+        collisions=int(np.sum(clearance < 0)),
+        input_violations=int(np.sum(~in_u)),
+        min_clearance=float(clearance.min()),
+        controller_time=float(traj.controller_times.sum()),
+        plant_time=float(traj.plant_time),
+        fallbacks=int(sum(c for s, c in counts.items() if s in fallback_names)),
+        status_counts=dict(counts),
+    )

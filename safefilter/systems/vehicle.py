@@ -1,0 +1,163 @@
+"""The non-control-affine kinematic vehicle of DESIGN §4 and its analytic ICBF.
+
+State ``x = (X, Y, ψ)`` (m, m, rad), input ``u = (v, δ)`` (m/s, rad)::
+
+    Ẋ = v cos ψ,   Ẏ = v sin ψ,   ψ̇ = (v / L) tan δ
+
+U is the ball ‖u‖ ≤ 0.5 (the paper's Fig. 3); reversing (v < 0) is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..protocols import BarrierRows
+from ..sets import Ball, Box
+from .obstacles import PAPER_VEHICLE_OBSTACLES, Obstacles
+
+__all__ = ["Vehicle", "VehicleBarrier", "VehicleGoToGoal"]
+
+
+@dataclass(frozen=True, eq=False)
+class Vehicle:
+    """Kinematic vehicle with steering through tan δ (wheelbase L = 0.1 m by default)."""
+
+    wheelbase: float = 0.1
+    obstacles: Obstacles = field(default_factory=lambda: PAPER_VEHICLE_OBSTACLES)
+    input_radius: float = 0.5
+    goal: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    name: str = "vehicle"
+    state_dim: int = 3
+    input_dim: int = 2
+
+    @property
+    def input_set(self) -> Ball:
+        """U = {‖u‖ ≤ input_radius}."""
+        return Ball(np.zeros(2), self.input_radius)
+
+    def dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """ẋ (..., 3) for x (..., 3), u (..., 2)."""
+        psi = x[..., 2]
+        v = u[..., 0]
+        return np.stack(
+            [v * np.cos(psi), v * np.sin(psi), v * np.tan(u[..., 1]) / self.wheelbase], axis=-1
+        )
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        """(X, Y), (..., 2)."""
+        return x[..., :2]
+
+    def state_box(self) -> Box:
+        """X = [−0.2, 1.2]² × [−π, π]: the region starts and goal live in, padded."""
+        return Box([-0.2, -0.2, -math.pi], [1.2, 1.2, math.pi])
+
+    def analytic_barrier(self, alpha: float = 5.0, margin: float = 1e-4) -> VehicleBarrier:
+        """Obstacle rows and the input-ball row (DESIGN §4)."""
+        return VehicleBarrier(self, alpha=alpha, margin=margin)
+
+    def sample_initial_states(self, count: int, rng: np.random.Generator) -> np.ndarray:
+        """Positions uniform in [0,1]², heading in [−π, π); redrawn within 0.05 of an obstacle."""
+        out = np.empty((count, 3))
+        i = 0
+        while i < count:
+            x = np.array([rng.uniform(), rng.uniform(), rng.uniform(-math.pi, math.pi)])
+            if self.obstacles.clearance(x[:2]) > 0.05 and np.linalg.norm(x[:2] - self.goal) > 0.1:
+                out[i] = x
+                i += 1
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleBarrier:
+    """Analytic ICBF rows for the vehicle, h ≥ 0 safe::
+
+        h_i = 2(p − c_i)·ṗ(x,u) + α(‖p − c_i‖² − (r_i + margin)²),  ṗ = v(cos ψ, sin ψ)
+        h_U = r_U² − ‖u‖²
+
+    ``∂h_i/∂δ = 0``: obstacle rows can only act through the speed (DESIGN §4).
+    """
+
+    vehicle: Vehicle
+    alpha: float = 5.0
+    margin: float = 1e-4
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> BarrierRows:
+        """h (M+1,), dh_dx (M+1, 3), dh_du (M+1, 2) at one (x, u)."""
+        obs = self.vehicle.obstacles
+        c, s = math.cos(x[2]), math.sin(x[2])
+        v = float(u[0])
+        d = x[:2] - obs.centers  # (M, 2)
+        dx, dy = d[:, 0], d[:, 1]
+        radial = dx * c + dy * s  # (p − c)·(cos ψ, sin ψ)
+        a = self.alpha
+        r = obs.radii + self.margin
+        k = obs.count
+        h = np.empty(k + 1)
+        h[:k] = 2.0 * v * radial + a * (dx * dx + dy * dy - r * r)
+        h[k] = self.vehicle.input_radius**2 - float(u @ u)
+        dh_dx = np.zeros((k + 1, 3))
+        dh_dx[:k, 0] = 2.0 * v * c + 2.0 * a * dx
+        dh_dx[:k, 1] = 2.0 * v * s + 2.0 * a * dy
+        dh_dx[:k, 2] = 2.0 * v * (dy * c - dx * s)
+        dh_du = np.zeros((k + 1, 2))
+        dh_du[:k, 0] = 2.0 * radial
+        dh_du[k] = -2.0 * u
+        return BarrierRows(h, dh_dx, dh_du)
+
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Batched h (..., M+1) for x (..., 3), u (..., 2)."""
+        obs = self.vehicle.obstacles
+        d = x[..., None, :2] - obs.centers
+        heading = np.stack([np.cos(x[..., 2]), np.sin(x[..., 2])], axis=-1)[..., None, :]
+        r = obs.radii + self.margin
+        h_obs = 2.0 * u[..., None, 0] * (d * heading).sum(-1) + self.alpha * (
+            (d * d).sum(-1) - r * r
+        )
+        h_u = self.vehicle.input_radius**2 - (u * u).sum(-1)
+        return np.concatenate([h_obs, h_u[..., None]], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleGoToGoal:
+    """A simple nominal controller that drives (and reverses) towards the goal.
+
+    With ``e = g − p``, ``θ = atan2(e_y, e_x)`` and heading error ``e_ψ = θ − ψ``::
+
+        v = v_max tanh(k_d ‖e‖) cos e_ψ,     δ = δ_max sin e_ψ
+
+    ‖π(x)‖ ≤ √(v_max² + δ_max²) < 0.5 with the defaults. Obstacles are ignored:
+    they are the filter's job. ``jacobian`` is exact (for φ's ∂π/∂x·F).
+    """
+
+    goal: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    v_max: float = 0.35
+    delta_max: float = 0.35
+    k_d: float = 3.0
+
+    def _parts(self, x: np.ndarray) -> tuple:
+        ex, ey = float(self.goal[0] - x[0]), float(self.goal[1] - x[1])
+        d2 = max(ex * ex + ey * ey, 1e-12)
+        d = math.sqrt(d2)
+        e_psi = math.atan2(ey, ex) - float(x[2])
+        return ex, ey, d2, d, math.cos(e_psi), math.sin(e_psi), math.tanh(self.k_d * d)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        _, _, _, _, ce, se, th = self._parts(x)
+        return np.array([self.v_max * th * ce, self.delta_max * se])
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """∂π/∂x (2, 3)."""
+        ex, ey, d2, d, ce, se, th = self._parts(x)
+        dd = (-ex / d, -ey / d)  # ∂‖e‖/∂p
+        dtheta = (ey / d2, -ex / d2)  # ∂θ/∂p; ∂e_ψ/∂ψ = −1
+        sech2 = 1.0 - th * th
+        jv = [
+            self.v_max * (self.k_d * sech2 * dd[i] * ce - th * se * dtheta[i]) for i in range(2)
+        ]
+        jd = [self.delta_max * ce * dtheta[i] for i in range(2)]
+        return np.array(
+            [[jv[0], jv[1], self.v_max * th * se], [jd[0], jd[1], -self.delta_max * ce]]
+        )

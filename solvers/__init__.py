@@ -1,0 +1,43 @@
+"""The ICBF filter's quadratic program: its data, closed form, and solver back-ends.
+
+>>> from solvers import ICBFProblem, solve, closed_form
+>>> sol = solve(ICBFProblem(p=[[1.0, 0.0]], q=[0.5]), solver="closed_form")
+>>> sol.v.tolist()
+[0.5, 0.0]
+"""
+
+from __future__ import annotations
+
+from .closed_form import closed_form, closed_form_slack
+from .exceptions import (
+    InfeasibleError,
+    ProblemError,
+    SafeFilterError,
+    SolverError,
+    SolverNotFoundError,
+)
+from .fallback import fallback_v, hard_feasible
+from .problem import ICBFProblem, QPMatrices
+from .registry import DEFAULT_SOLVER, available_solvers, get_backend, register, solve
+from .solution import ICBFSolution, Status
+
+__all__ = [
+    "DEFAULT_SOLVER",
+    "ICBFProblem",
+    "ICBFSolution",
+    "InfeasibleError",
+    "ProblemError",
+    "QPMatrices",
+    "SafeFilterError",
+    "SolverError",
+    "SolverNotFoundError",
+    "Status",
+    "available_solvers",
+    "closed_form",
+    "closed_form_slack",
+    "fallback_v",
+    "get_backend",
+    "hard_feasible",
+    "register",
+    "solve",
+]

@@ -1,0 +1,66 @@
+"""Shared adapter for back-ends reached through qpsolvers.
+
+Each solver file holds only its tight-tolerance settings (the defaults of
+several solvers stop at 1e-3 accuracy) and registers one ``QpsolversBackend``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+
+from .._finalize import finalize
+from ..problem import ICBFProblem
+from ..registry import register
+from ..solution import ICBFSolution
+
+class QpsolversBackend:
+    """Solve the explicit QP through ``qpsolvers.solve_problem``.
+
+    Parameters
+    ----------
+    name : str
+        The qpsolvers solver name.
+    settings : dict
+        Tight-tolerance keyword arguments passed to the solver.
+    sparse : bool
+        Default matrix format (the study also runs the other one).
+    """
+
+    def __init__(self, name: str, settings: dict[str, Any], sparse: bool) -> None:
+        self.name = name
+        self.settings = dict(settings)
+        self.sparse = sparse
+
+    def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        sparse = bool(options.pop("sparse", self.sparse))
+        settings = {**self.settings, **options}
+        mats = problem.matrices()
+        # qpsolvers passes ±inf through to every solver it drives; omit an all-infinite box.
+        lb = mats.lb if np.any(np.isfinite(mats.lb)) else None
+        ub = mats.ub if np.any(np.isfinite(mats.ub)) else None
+        P, G = mats.P, mats.G
+        if sparse:
+            P, G = sp.csc_matrix(P), sp.csc_matrix(G)
+        qp = qpsolvers.Problem(P, mats.c, G, mats.h, None, None, lb, ub)
+        start = time.perf_counter()
+        message = ""
+        try:
+            result = qpsolvers.solve_problem(qp, solver=self.name, **settings)
+            w = result.x if result.found else None
+            if w is None:
+                message = f"{self.name} reported no solution"
+        except Exception as exc:  # a back-end that raises is a failed solve, not a crash
+            w, message = None, f"{self.name} raised {type(exc).__name__}: {exc}"
+        elapsed = time.perf_counter() - start
+        return finalize(problem, w, self.name, elapsed, message=message)
+
+
+def register_qpsolvers(name: str, settings: dict[str, Any], sparse: bool) -> None:
+    """Register ``name`` if qpsolvers can drive it here."""
+    if name in qpsolvers.available_solvers:
+        register(QpsolversBackend(name, settings, sparse))

@@ -1,0 +1,98 @@
+"""cvxpy back-end: the problem is built once per structure with Parameters, re-solved per call.
+
+Many users model their filter QPs in cvxpy; this back-end shows what that
+costs and serves as an independent cross-check of the explicit matrices.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+
+from .._finalize import finalize
+from ..problem import ICBFProblem
+from ..registry import register
+from ..solution import ICBFSolution
+
+SETTINGS: dict[str, Any] = dict(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10)
+
+
+class _Model:
+    def __init__(self, problem: ICBFProblem) -> None:
+        k, m, ns = problem.k, problem.m, problem.n_soft
+        self.v = cp.Variable(m)
+        self.p = cp.Parameter((k, m))
+        self.q = cp.Parameter(k)
+        self.lo_mask = np.isfinite(problem.lower)
+        self.hi_mask = np.isfinite(problem.upper)
+        self.lo = cp.Parameter(int(self.lo_mask.sum()))
+        self.hi = cp.Parameter(int(self.hi_mask.sum()))
+        self.rho = cp.Parameter(nonneg=True)
+        lhs = self.p @ self.v
+        cons = []
+        objective = cp.sum_squares(self.v)
+        if ns:
+            self.s = cp.Variable(ns)
+            E = np.zeros((k, ns))
+            E[problem.soft_index, np.arange(ns)] = 1.0
+            lhs = lhs + E @ self.s
+            cons.append(self.s >= 0)
+            objective = objective + self.rho * cp.sum_squares(self.s)
+        else:
+            self.s = None
+        cons.append(lhs >= self.q)
+        if self.lo_mask.any():
+            cons.append(self.v[np.flatnonzero(self.lo_mask)] >= self.lo)
+        if self.hi_mask.any():
+            cons.append(self.v[np.flatnonzero(self.hi_mask)] <= self.hi)
+        self.problem = cp.Problem(cp.Minimize(objective), cons)
+
+    def solve(self, problem: ICBFProblem, settings: dict[str, Any]) -> np.ndarray | None:
+        self.p.value = problem.p
+        self.q.value = problem.q
+        if self.lo_mask.any():
+            self.lo.value = problem.lower[self.lo_mask]
+        if self.hi_mask.any():
+            self.hi.value = problem.upper[self.hi_mask]
+        self.rho.value = problem.slack_weight
+        self.problem.solve(**settings)
+        if self.problem.status not in ("optimal", "optimal_inaccurate") or self.v.value is None:
+            return None
+        parts = [self.v.value]
+        if self.s is not None:
+            parts.append(self.s.value)
+        return np.concatenate(parts)
+
+
+class CvxpyBackend:
+    """cvxpy with Parameters (DPP), one compiled model per problem structure."""
+
+    name = "cvxpy"
+
+    def __init__(self) -> None:
+        self._models: dict[tuple, _Model] = {}
+
+    def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        settings = {**SETTINGS, **options}
+        if settings.get("solver") != "CLARABEL":
+            settings.pop("tol_gap_abs", None)
+            settings.pop("tol_gap_rel", None)
+        model = self._models.get(problem.structure)
+        if model is None:
+            model = self._models[problem.structure] = _Model(problem)
+        start = time.perf_counter()
+        message = ""
+        try:
+            w = model.solve(problem, settings)
+            if w is None:
+                message = f"cvxpy status: {model.problem.status}"
+        except Exception as exc:  # a raising back-end is a failed solve, not a crash
+            w, message = None, f"cvxpy raised {type(exc).__name__}: {exc}"
+        elapsed = time.perf_counter() - start
+        return finalize(problem, w, self.name, elapsed, message=message)
+
+
+register(CvxpyBackend())

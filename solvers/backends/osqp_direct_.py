@@ -1,0 +1,169 @@
+"""OSQP used directly: set up once per problem structure, then update and warm-start.
+
+This is the control-loop fast path. Problems of the same ``structure`` (rows,
+input dimension, soft pattern, finite-bound pattern) share one OSQP workspace;
+each call writes the new ``p`` into the constraint matrix's fixed sparsity
+pattern, updates the bounds, and warm-starts from the previous solution.
+
+OSQP form: ``min ½wᵀPw s.t. l ≤ A w ≤ u`` with
+``A = [[p, E_soft], [I]]``, ``l = [q, lower, 0]``, ``u = [+∞, upper, +∞]``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .._finalize import finalize
+from ..problem import ICBFProblem
+from ..registry import register
+from ..solution import ICBFSolution
+
+SETTINGS: dict[str, Any] = dict(
+    eps_abs=1e-9,
+    eps_rel=1e-9,
+    eps_prim_inf=1e-9,
+    eps_dual_inf=1e-9,
+    polish=False,
+    check_termination=5,
+    max_iter=20000,
+    warm_starting=True,
+    verbose=False,
+)
+"""Tight defaults: OSQP's own (eps 1e-3) miss the closed form by ~1e-3 and, at
+ρ = 1e4, stop at the iteration limit on some instances. Polishing stays off:
+osqp 1.x prints an unguarded line on every polish with no active set
+(osqp/osqp#785), and eps = 1e-9 already gives ~1e-8 accuracy on these
+problems, warm-started in ~40 iterations."""
+
+
+class OSQPWorkspace:
+    """One OSQP solver for problems of a fixed structure, updated in place."""
+
+    def __init__(self, problem: ICBFProblem, settings: dict[str, Any]) -> None:
+        k, m, ns = problem.k, problem.m, problem.n_soft
+        n = m + ns
+        self.structure = problem.structure
+        self.slack_weight = problem.slack_weight
+        self.settings = dict(settings)
+        # Column-major (CSC) layout with every p entry structurally present.
+        rows: list[int] = []
+        indptr = [0]
+        self._p_pos = np.empty((k, m), dtype=np.int64)
+        for j in range(m):
+            for i in range(k):
+                self._p_pos[i, j] = len(rows)
+                rows.append(i)
+            rows.append(k + j)
+            indptr.append(len(rows))
+        for j, i in enumerate(problem.soft_index):
+            rows.extend([int(i), k + m + j])
+            indptr.append(len(rows))
+        self._Ax = np.ones(len(rows))
+        self._Ax[self._p_pos] = problem.p
+        A = sp.csc_matrix(
+            (self._Ax.copy(), np.array(rows), np.array(indptr)), shape=(k + n, n)
+        )
+        P = sp.diags(
+            np.concatenate([np.full(m, 2.0), np.full(ns, 2.0 * problem.slack_weight)])
+        ).tocsc()
+        inf = 1e30  # OSQP_INFTY
+        self._l = np.maximum(np.concatenate([problem.q, problem.lower, np.zeros(ns)]), -inf)
+        self._u = np.minimum(
+            np.concatenate([np.full(k, inf), problem.upper, np.full(ns, inf)]), inf
+        )
+        self._k, self._m = k, m
+        self.solver = osqp.OSQP()
+        self.solver.setup(P, np.zeros(n), A, self._l, self._u, **self.settings)
+        self._solved = self.solver.constant("OSQP_SOLVED")
+        self._inaccurate = self.solver.constant("OSQP_SOLVED_INACCURATE")
+        self._infinity = self.solver.constant("OSQP_INFTY")
+        # osqp>=1.0 wraps a compiled solver whose update / solve calls skip the
+        # wrapper's per-call copies (~15 µs); use it where present.
+        self._ext = getattr(self.solver, "_solver", None)
+        if not all(
+            hasattr(self._ext, a) for a in ("update_data_vec", "update_data_mat", "solution")
+        ):
+            self._ext = None
+        self._fresh = True
+
+    def solve(self, problem: ICBFProblem) -> ICBFSolution:
+        """Update the workspace with ``problem``'s data and solve, warm-started."""
+        k, m = self._k, self._m
+        start = time.perf_counter()
+        if not self._fresh:
+            self._Ax[self._p_pos] = problem.p
+            self._l[:k] = problem.q
+            self._l[k : k + m] = np.maximum(problem.lower, -self._infinity)
+            self._u[k : k + m] = np.minimum(problem.upper, self._infinity)
+            px = None
+            if problem.slack_weight != self.slack_weight:
+                px = np.concatenate(
+                    [np.full(m, 2.0), np.full(problem.n_soft, 2.0 * problem.slack_weight)]
+                )
+                self.slack_weight = problem.slack_weight
+            if self._ext is not None:
+                self._ext.update_data_vec(q=None, l=self._l, u=self._u)
+                self._ext.update_data_mat(P_x=px, P_i=None, A_x=self._Ax, A_i=None)
+            else:
+                self.solver.update(Ax=self._Ax, l=self._l, u=self._u)
+                if px is not None:
+                    self.solver.update(Px=px)
+        self._fresh = False
+        if self._ext is not None:
+            self._ext.solve()
+            info = self._ext.info
+            x = self._ext.solution.x
+        else:
+            result = self.solver.solve(raise_error=False)
+            info, x = result.info, result.x
+        elapsed = time.perf_counter() - start
+        status = info.status_val
+        message = ""
+        if status in (self._solved, self._inaccurate):
+            w = x
+        else:
+            w = None
+            message = f"OSQP status: {info.status}"
+        return finalize(problem, w, "osqp_direct", elapsed, info.iter, message)
+
+
+class OSQPDirectBackend:
+    """Registry entry: keeps a small cache of workspaces keyed by problem structure."""
+
+    name = "osqp_direct"
+
+    def __init__(self, settings: dict[str, Any] | None = None, max_workspaces: int = 64) -> None:
+        self.settings = dict(SETTINGS if settings is None else settings)
+        self.max_workspaces = max_workspaces
+        self._workspaces: OrderedDict[tuple, OSQPWorkspace] = OrderedDict()
+
+    def workspace(self, problem: ICBFProblem, settings: dict[str, Any]) -> OSQPWorkspace:
+        """The cached workspace for this problem's structure and settings (set up if new)."""
+        key = (problem.structure, tuple(sorted(settings.items())))
+        ws = self._workspaces.get(key)
+        if ws is None:
+            ws = OSQPWorkspace(problem, settings)
+            self._workspaces[key] = ws
+            if len(self._workspaces) > self.max_workspaces:
+                self._workspaces.popitem(last=False)
+        else:
+            self._workspaces.move_to_end(key)
+        return ws
+
+    def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        settings = {**self.settings, **options} if options else self.settings
+        try:
+            return self.workspace(problem, settings).solve(problem)
+        except Exception as exc:  # a raising back-end is a failed solve, not a crash
+            return finalize(
+                problem, None, self.name, 0.0, message=f"OSQP raised {type(exc).__name__}: {exc}"
+            )
+
+
+register(OSQPDirectBackend())

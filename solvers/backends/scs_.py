@@ -1,0 +1,11 @@
+"""SCS (splitting conic solver): tight tolerances so the plain QP matches the closed form to 1e-6."""
+
+from __future__ import annotations
+
+import scs  # noqa: F401  (absent package: this back-end is not registered)
+
+from ._qpsolvers_base import register_qpsolvers
+
+SETTINGS = dict(eps_abs=1e-9, eps_rel=1e-9, max_iters=200000)
+
+register_qpsolvers("scs", SETTINGS, sparse=True)

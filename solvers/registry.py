@@ -1,0 +1,111 @@
+"""Back-end registry and the ``solve`` entry point.
+
+Back-ends register themselves when their import succeeds (see
+``solvers.backends``); a missing optional solver is simply absent from
+``available_solvers()``, and asking for it names the pip extra to install.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+from .exceptions import SolverNotFoundError
+from .problem import ICBFProblem
+from .solution import ICBFSolution, Status
+
+__all__ = ["Backend", "register", "available_solvers", "get_backend", "solve", "DEFAULT_SOLVER"]
+
+DEFAULT_SOLVER = "osqp_direct"
+"""The filter's default QP back-end (chosen by the solver study; see README)."""
+
+# Every name a back-end may have, with the extra that installs it.
+KNOWN_SOLVERS: dict[str, str] = {
+    "closed_form": "(built in)",
+    "osqp_direct": "qp",
+    "cvxpy": "qp",
+    "osqp": "qp",
+    "daqp": "qp",
+    "quadprog": "qp",
+    "piqp": "qp",
+    "proxqp": "qp",
+    "clarabel": "qp",
+    "highs": "qp",
+    "scs": "qp",
+    "ecos": "qp",
+    "cvxopt": "qp",
+    "qpalm": "qp",
+    "qpoases": "qp",
+    "qpswift": "qp",
+    "hpipm": "qp",
+    "kvxopt": "qp",
+    "gurobi": "(commercial: pip install gurobipy)",
+    "mosek": "(commercial: pip install mosek)",
+}
+
+
+class Backend(Protocol):
+    """A QP back-end: a name and a ``solve`` that never raises on solver trouble."""
+
+    name: str
+
+    def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        """Solve ``problem`` and return a finalized solution."""
+        ...
+
+
+_BACKENDS: dict[str, Backend] = {}
+
+
+def register(backend: Backend) -> None:
+    """Make ``backend`` available under ``backend.name`` (the last registration wins)."""
+    _BACKENDS[backend.name] = backend
+
+
+def _load() -> None:
+    from . import backends  # noqa: F401  (import registers what is installed)
+
+
+def available_solvers() -> list[str]:
+    """Names of the back-ends installed here, sorted."""
+    _load()
+    return sorted(_BACKENDS)
+
+
+def get_backend(name: str) -> Backend:
+    """The back-end registered as ``name``; raises SolverNotFoundError naming the extra."""
+    _load()
+    try:
+        return _BACKENDS[name]
+    except KeyError:
+        extra = KNOWN_SOLVERS.get(name)
+        if extra is None:
+            raise SolverNotFoundError(
+                f"unknown solver {name!r}; available here: {sorted(_BACKENDS)}"
+            ) from None
+        hint = f"pip install 'safefilter[{extra}]'" if extra == "qp" else extra
+        raise SolverNotFoundError(f"solver {name!r} is not installed: {hint}") from None
+
+
+def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> ICBFSolution:
+    """Solve the filter QP with the named back-end (default ``DEFAULT_SOLVER``).
+
+    In the exact slack mode (the default) a problem with soft rows is first
+    solved with every row hard; only if that is infeasible is the penalised
+    QP solved, so the returned slack is nonzero only when it has to be.
+    """
+    backend = get_backend(DEFAULT_SOLVER if solver is None else solver)
+    if problem.n_soft == 0 or problem.slack_mode == "penalty":
+        return backend.solve(problem, **options)
+    first = backend.solve(problem.hardened, **options)
+    if first.status is not Status.INFEASIBLE:
+        return first
+    second = backend.solve(problem, **options)
+    if second.optimal:
+        return _with_time(second, first.solve_time + second.solve_time)
+    return second
+
+
+def _with_time(sol: ICBFSolution, seconds: float) -> ICBFSolution:
+    from dataclasses import replace
+
+    return replace(sol, solve_time=seconds)
