@@ -14,12 +14,15 @@ import sys
 __all__ = ["main", "COMMANDS"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("safefilter.demo", "analytic vehicle demo: 20 starts, metrics table and plot"),
+    "demo": (
+        "safefilter.commands.demo",
+        "analytic vehicle demo: 20 starts, metrics table and plot",
+    ),
     "datagen": ("learning.commands", "generate D_F, D_c and D_h for a system"),
     "train": ("learning.commands", "train F_θ, π_θ and h_θ from a run folder"),
     "simulate": ("learning.commands", "closed loop with the learned filter"),
-    "verify": ("verification.commands", "sampling-based ICBF verification report"),
-    "solvers": ("solvers.study.commands", "QP solver comparison study"),
+    "verify": ("safefilter.commands.verify", "sampling-based ICBF verification report"),
+    "solvers": ("safefilter.commands.solver_study", "QP solver comparison study"),
 }
 
 

@@ -185,7 +185,9 @@ class ICBFFilter:
         self._u_ub = as_bound_array("u_ub", u_ub, m, np.inf)
         if np.any(self._v_lb > self._v_ub) or np.any(self._u_lb > self._u_ub):
             raise ProblemError("empty bounds: need v_lb <= v_ub and u_lb <= u_ub")
-        self._has_u_bounds = bool(np.any(np.isfinite(self._u_lb)) or np.any(np.isfinite(self._u_ub)))
+        self._has_u_bounds = bool(
+            np.any(np.isfinite(self._u_lb)) or np.any(np.isfinite(self._u_ub))
+        )
         soft = self._soft_in
         if soft is None:
             self._soft = np.zeros(k, dtype=bool)
@@ -194,6 +196,9 @@ class ICBFFilter:
             self._soft = np.full(k, bool(s)) if s.ndim == 0 else s
             if self._soft.shape != (k,):
                 raise ProblemError(f"soft must have shape ({k},), got {self._soft.shape}")
+        self._soft_index = np.flatnonzero(self._soft)
+        finite = [np.isfinite(b).any() for b in (self._v_lb, self._v_ub, self._u_lb, self._u_ub)]
+        self._bounded = None if any(finite) else False
         self._n, self._m, self._k = n, m, k
 
     # ------------------------------------------------------------------- step
@@ -218,7 +223,8 @@ class ICBFFilter:
         if self.mode == "closed_form":
             rows = soft_min(rows, self.beta)
         p, q = p_q(rows, f, phi, self.gamma)
-        if not math.isfinite(float(q.sum() + p.sum() + phi.sum())):
+        # One reduction catches NaN/inf anywhere in p, q or φ (inf·0 is NaN too).
+        if not math.isfinite(float(q @ q + p.ravel() @ p.ravel() + phi @ phi)):
             sol = self._non_finite(p.shape[0])
             phi = np.where(np.isfinite(phi), phi, 0.0)
         elif self.mode == "closed_form":
@@ -229,7 +235,15 @@ class ICBFFilter:
                 lower = np.maximum(lower, (self._u_lb - u) / self.dt - phi)
                 upper = np.minimum(upper, (self._u_ub - u) / self.dt - phi)
             prob = ICBFProblem.trusted(
-                p, q, self._soft, lower, upper, self.slack_weight, self.slack_mode
+                p,
+                q,
+                self._soft,
+                lower,
+                upper,
+                self.slack_weight,
+                self.slack_mode,
+                soft_index=self._soft_index,
+                bounded=self._bounded,
             )
             sol = solve_qp(prob, self.solver, **self.solver_options)
         v = sol.v
@@ -256,13 +270,25 @@ class ICBFFilter:
             v, status, msg = p * (q / pp), Status.SOLVED, ""
         active = (0,) if (q > 0.0 and status is Status.SOLVED) else ()
         return ICBFSolution(
-            v, np.zeros(1), status, active, "closed_form", time.perf_counter() - t0,
-            np.zeros(p.size, dtype=bool), msg,
+            v,
+            np.zeros(1),
+            status,
+            active,
+            "closed_form",
+            time.perf_counter() - t0,
+            np.zeros(p.size, dtype=bool),
+            msg,
         )
 
     def _non_finite(self, k: int) -> ICBFSolution:
         m = self._m or 0
         return ICBFSolution(
-            np.zeros(m), np.zeros(k), Status.SOLVER_FAILED, (), "none", 0.0,
-            np.zeros(m, dtype=bool), "model returned non-finite h, F, φ or gradients; v = 0",
+            np.zeros(m),
+            np.zeros(k),
+            Status.SOLVER_FAILED,
+            (),
+            "none",
+            0.0,
+            np.zeros(m, dtype=bool),
+            "model returned non-finite h, F, φ or gradients; v = 0",
         )

@@ -11,6 +11,7 @@ and the filter row is ``pᵀv ≥ q`` (i.e. ḣ ≥ −γ(h)). ``h ≥ 0`` is sa
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,9 @@ from .protocols import BarrierRows
 __all__ = ["p_q", "soft_min"]
 
 
-def p_q(rows: BarrierRows, f: np.ndarray, phi: np.ndarray, gamma: Any) -> tuple[np.ndarray, np.ndarray]:
+def p_q(
+    rows: BarrierRows, f: np.ndarray, phi: np.ndarray, gamma: Any
+) -> tuple[np.ndarray, np.ndarray]:
     """p (k, m) and q (k,) for every barrier row at one point."""
     p = rows.dh_du
     q = -(rows.dh_dx @ f + p @ phi + gamma(rows.h))
@@ -37,12 +40,12 @@ def soft_min(rows: BarrierRows, beta: float) -> BarrierRows:
     h = rows.h
     if h.shape[0] == 1:
         return rows
-    a = -beta * h
-    amax = a.max()
-    e = np.exp(a - amax)
-    total = e.sum()
-    w = e / total
-    value = -(amax + np.log(total)) / beta
+    a = [-beta * hi for hi in h.tolist()]
+    amax = max(a)
+    e = [math.exp(ai - amax) for ai in a]
+    total = sum(e)
+    w = np.array(e) / total
+    value = -(amax + math.log(total)) / beta
     return BarrierRows(
         h=np.array([value]), dh_dx=(w @ rows.dh_dx)[None, :], dh_du=(w @ rows.dh_du)[None, :]
     )

@@ -9,8 +9,9 @@ import numpy as np
 __all__ = ["rk4_step", "euler_step"]
 
 
-def rk4_step(f: Callable[[np.ndarray, np.ndarray], np.ndarray], x: np.ndarray, u: np.ndarray,
-             dt: float) -> np.ndarray:
+def rk4_step(
+    f: Callable[[np.ndarray, np.ndarray], np.ndarray], x: np.ndarray, u: np.ndarray, dt: float
+) -> np.ndarray:
     """One classical Runge–Kutta step, zero-order hold on u. Works batched (..., n)."""
     k1 = f(x, u)
     k2 = f(x + 0.5 * dt * k1, u)
@@ -19,7 +20,8 @@ def rk4_step(f: Callable[[np.ndarray, np.ndarray], np.ndarray], x: np.ndarray, u
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def euler_step(f: Callable[[np.ndarray, np.ndarray], np.ndarray], x: np.ndarray, u: np.ndarray,
-               dt: float) -> np.ndarray:
+def euler_step(
+    f: Callable[[np.ndarray, np.ndarray], np.ndarray], x: np.ndarray, u: np.ndarray, dt: float
+) -> np.ndarray:
     """One explicit Euler step."""
     return x + dt * f(x, u)

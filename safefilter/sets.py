@@ -28,7 +28,9 @@ class Box:
         lo = np.asarray(self.lo, dtype=float).reshape(-1)
         hi = np.asarray(self.hi, dtype=float).reshape(-1)
         if lo.shape != hi.shape or lo.size == 0:
-            raise ProblemError(f"Box lo and hi must have equal shape (d,), got {lo.shape}, {hi.shape}")
+            raise ProblemError(
+                f"Box lo and hi must have equal shape (d,), got {lo.shape}, {hi.shape}"
+            )
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise ProblemError("Box lo and hi must be finite")
         if np.any(lo > hi):

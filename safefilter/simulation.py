@@ -134,13 +134,23 @@ def trajectory_metrics(
 ) -> Metrics:
     """Metrics of one trajectory; Q defaults to I, R to 0.1·I (DESIGN §5)."""
     n, m = system.state_dim, system.input_dim
-    Qm = np.eye(n) if Q is None else np.broadcast_to(np.asarray(Q, dtype=float), (n, n)) if np.ndim(Q) == 2 else float(Q) * np.eye(n)
+    Qm = (
+        np.eye(n)
+        if Q is None
+        else np.broadcast_to(np.asarray(Q, dtype=float), (n, n))
+        if np.ndim(Q) == 2
+        else float(Q) * np.eye(n)
+    )
     Rm = np.asarray(R, dtype=float) * np.eye(m) if np.ndim(R) == 0 else np.asarray(R, dtype=float)
     end = traj.reached_step if traj.reached_step is not None else len(traj.inputs)
     xs, us = traj.states[:end], traj.inputs[:end]
     cost = float(np.einsum("ki,ij,kj->", xs, Qm, xs) + np.einsum("ki,ij,kj->", us, Rm, us))
     clearance = system.obstacles.clearance(system.position(traj.states))
-    in_u = system.input_set.margin(traj.inputs) >= -input_tolerance if len(traj.inputs) else np.ones(0, bool)
+    in_u = (
+        system.input_set.margin(traj.inputs) >= -input_tolerance
+        if len(traj.inputs)
+        else np.ones(0, bool)
+    )
     counts = Counter(traj.statuses)
     fallback_names = {"infeasible", "solver-failed", "fallback"}
     return Metrics(

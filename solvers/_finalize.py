@@ -49,15 +49,15 @@ def finalize(
         return _fallback(problem, status, solver, solve_time, iterations, message)
     v = np.minimum(np.maximum(w[:m], problem.lower), problem.upper)
     residual = (problem.p @ v - problem.q).tolist()
-    soft = problem.soft_list
-    scale = problem.q_scale
+    q_list = problem.q.tolist()
+    soft = problem.soft_index.tolist() if problem.n_soft else ()
     slack = [0.0] * len(residual)
     active = []
     relaxed = False
     worst = 0.0
     for i, r in enumerate(residual):
-        tol = scale[i]
-        if soft[i]:
+        tol = 1.0 + abs(q_list[i])
+        if soft and i in soft:
             if r < 0.0:
                 slack[i] = -r
                 relaxed = relaxed or -r > SLACK_TOL
@@ -80,7 +80,14 @@ def finalize(
     else:
         status = Status.SOLVED
     return ICBFSolution(
-        v, np.array(slack), status, tuple(active), solver, solve_time, bound_active, message,
+        v,
+        np.array(slack),
+        status,
+        tuple(active),
+        solver,
+        solve_time,
+        bound_active,
+        message,
         iterations,
     )
 

@@ -109,9 +109,7 @@ class ICBFProblem:
         if not np.isfinite(rho) or rho <= 0:
             raise ProblemError(f"slack_weight must be a finite positive float, got {rho}")
         if self.slack_mode not in ("exact", "penalty"):
-            raise ProblemError(
-                f"slack_mode must be 'exact' or 'penalty', got {self.slack_mode!r}"
-            )
+            raise ProblemError(f"slack_mode must be 'exact' or 'penalty', got {self.slack_mode!r}")
         v_lb = as_bound_array("v_lb", self.v_lb, m, -np.inf)
         v_ub = as_bound_array("v_ub", self.v_ub, m, np.inf)
         if np.any(v_lb > v_ub):
@@ -170,16 +168,6 @@ class ICBFProblem:
         """Indices of the soft rows, in order; slack j belongs to row soft_index[j]."""
         return np.flatnonzero(self.soft)
 
-    @cached_property
-    def soft_list(self) -> list[bool]:
-        """``soft`` as a Python list (the per-step checks loop over it)."""
-        return self.soft.tolist()
-
-    @cached_property
-    def q_scale(self) -> list[float]:
-        """``1 + |q_i|``: the scale of each row's feasibility and activity tolerances."""
-        return (1.0 + np.abs(self.q)).tolist()
-
     @property
     def n_soft(self) -> int:
         """Number of slack variables."""
@@ -205,7 +193,7 @@ class ICBFProblem:
         """One row and no finite bound: the closed form is exact."""
         return self.k == 1 and not self.has_bounds
 
-    @property
+    @cached_property
     def structure(self) -> tuple:
         """What fixes the sparsity pattern: (k, m, soft rows, finite-bound pattern)."""
         return (
@@ -226,19 +214,40 @@ class ICBFProblem:
         upper: np.ndarray,
         slack_weight: float = 1e4,
         slack_mode: str = "exact",
+        *,
+        soft_index: np.ndarray | None = None,
+        bounded: bool | None = None,
     ) -> ICBFProblem:
         """Build without validation, from arrays the caller has already checked.
 
         For the filter's hot path: ``p`` (k, m) and ``q`` (k,) finite float64,
         ``soft`` bool (k,), and the combined box ``lower ≤ v ≤ upper`` (m,).
+        A caller that knows them may pass ``soft_index`` (``flatnonzero(soft)``)
+        and ``bounded=False`` (no finite bound) to skip recomputing them.
         """
         self = object.__new__(cls)
         d = self.__dict__
         d.update(
-            p=p, q=q, soft=soft, v_lb=lower, v_ub=upper, u=None, phi=None, dt=None,
-            u_lb=None, u_ub=None, slack_weight=slack_weight, slack_mode=slack_mode,
-            lower=lower, upper=upper,
+            p=p,
+            q=q,
+            soft=soft,
+            v_lb=lower,
+            v_ub=upper,
+            u=None,
+            phi=None,
+            dt=None,
+            u_lb=None,
+            u_ub=None,
+            slack_weight=slack_weight,
+            slack_mode=slack_mode,
+            lower=lower,
+            upper=upper,
         )
+        if soft_index is not None:
+            d["soft_index"] = soft_index
+        if bounded is False:
+            d["has_bounds"] = False
+            d["bounds_empty"] = False
         return self
 
     # --------------------------------------------------------------- matrices

@@ -61,8 +61,15 @@ def register(backend: Backend) -> None:
     _BACKENDS[backend.name] = backend
 
 
+_loaded = False
+
+
 def _load() -> None:
-    from . import backends  # noqa: F401  (import registers what is installed)
+    global _loaded
+    if not _loaded:
+        from . import backends  # noqa: F401  (import registers what is installed)
+
+        _loaded = True
 
 
 def available_solvers() -> list[str]:
@@ -73,6 +80,9 @@ def available_solvers() -> list[str]:
 
 def get_backend(name: str) -> Backend:
     """The back-end registered as ``name``; raises SolverNotFoundError naming the extra."""
+    backend = _BACKENDS.get(name)
+    if backend is not None:
+        return backend
     _load()
     try:
         return _BACKENDS[name]

@@ -13,6 +13,7 @@ Safety: keep the time headway, ``b = z − T_h v ≥ 0``. b has relative degree
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -49,16 +50,14 @@ class AdaptiveCruiseControl:
         """|u| ≤ c M g."""
         return Ball(np.zeros(1), self.max_force)
 
-    def resistance(self, v: np.ndarray) -> np.ndarray:
+    def resistance(self, v: Any) -> Any:
         """F_r(v) (N)."""
         return self.f0 + self.f1 * v + self.f2 * v * v
 
     def dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """ẋ (..., 2)."""
         v = x[..., 0]
-        return np.stack(
-            [(u[..., 0] - self.resistance(v)) / self.mass, self.v_lead - v], axis=-1
-        )
+        return np.stack([(u[..., 0] - self.resistance(v)) / self.mass, self.v_lead - v], axis=-1)
 
     def state_box(self) -> Box:
         """Speeds 0–30 m/s, distances 0–200 m."""
@@ -89,7 +88,10 @@ class ACCBarrier:
         dfr = s.f1 + 2 * s.f2 * v
         umax = s.max_force
         h = np.array(
-            [(s.v_lead - v) - T * (float(u[0]) - fr) / M + a * (z - T * v), 1.0 - (u[0] / umax) ** 2]
+            [
+                (s.v_lead - v) - T * (float(u[0]) - fr) / M + a * (z - T * v),
+                1.0 - (u[0] / umax) ** 2,
+            ]
         )
         dh_dx = np.array([[-1.0 + T * dfr / M - a * T, a], [0.0, 0.0]])
         dh_du = np.array([[-T / M], [-2.0 * u[0] / umax**2]])

@@ -64,7 +64,7 @@ class DoubleIntegrator:
 
     def sample_initial_states(self, count: int, rng: np.random.Generator) -> np.ndarray:
         """At rest, positions uniform in [0,1]^d and 0.05 clear of every obstacle."""
-        out = []
+        out: list[np.ndarray] = []
         while len(out) < count:
             p = rng.uniform(size=self.dim)
             if self.obstacles.clearance(p) > 0.05:

@@ -40,6 +40,11 @@ class Vehicle:
 
     def dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """ẋ (..., 3) for x (..., 3), u (..., 2)."""
+        if x.ndim == 1 and u.ndim == 1:  # the control-loop call: scalar math is 3x faster
+            sp, hd = float(u[0]), float(x[2])
+            return np.array(
+                [sp * math.cos(hd), sp * math.sin(hd), sp * math.tan(float(u[1])) / self.wheelbase]
+            )
         psi = x[..., 2]
         v = u[..., 0]
         return np.stack(
@@ -87,25 +92,29 @@ class VehicleBarrier:
     def rows(self, x: np.ndarray, u: np.ndarray) -> BarrierRows:
         """h (M+1,), dh_dx (M+1, 3), dh_du (M+1, 2) at one (x, u)."""
         obs = self.vehicle.obstacles
-        c, s = math.cos(x[2]), math.sin(x[2])
-        v = float(u[0])
-        d = x[:2] - obs.centers  # (M, 2)
-        dx, dy = d[:, 0], d[:, 1]
-        radial = dx * c + dy * s  # (p − c)·(cos ψ, sin ψ)
+        X, Y, psi = float(x[0]), float(x[1]), float(x[2])
+        v, delta = float(u[0]), float(u[1])
+        c, s = math.cos(psi), math.sin(psi)
         a = self.alpha
-        r = obs.radii + self.margin
-        k = obs.count
-        h = np.empty(k + 1)
-        h[:k] = 2.0 * v * radial + a * (dx * dx + dy * dy - r * r)
-        h[k] = self.vehicle.input_radius**2 - float(u @ u)
-        dh_dx = np.zeros((k + 1, 3))
-        dh_dx[:k, 0] = 2.0 * v * c + 2.0 * a * dx
-        dh_dx[:k, 1] = 2.0 * v * s + 2.0 * a * dy
-        dh_dx[:k, 2] = 2.0 * v * (dy * c - dx * s)
-        dh_du = np.zeros((k + 1, 2))
-        dh_du[:k, 0] = 2.0 * radial
-        dh_du[k] = -2.0 * u
-        return BarrierRows(h, dh_dx, dh_du)
+        h, gx, gu = [], [], []
+        # Scalar loop: M is small, and per-element numpy calls cost more than the math.
+        for (cx, cy), r in zip(obs.centers.tolist(), obs.radii.tolist()):
+            dx, dy = X - cx, Y - cy
+            radial = dx * c + dy * s  # (p − c)·(cos ψ, sin ψ)
+            rr = r + self.margin
+            h.append(2.0 * v * radial + a * (dx * dx + dy * dy - rr * rr))
+            gx.append(
+                (
+                    2.0 * v * c + 2.0 * a * dx,
+                    2.0 * v * s + 2.0 * a * dy,
+                    2.0 * v * (dy * c - dx * s),
+                )
+            )
+            gu.append((2.0 * radial, 0.0))
+        h.append(self.vehicle.input_radius**2 - v * v - delta * delta)
+        gx.append((0.0, 0.0, 0.0))
+        gu.append((-2.0 * v, -2.0 * delta))
+        return BarrierRows(np.array(h), np.array(gx), np.array(gu))
 
     def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Batched h (..., M+1) for x (..., 3), u (..., 2)."""
@@ -154,9 +163,7 @@ class VehicleGoToGoal:
         dd = (-ex / d, -ey / d)  # ∂‖e‖/∂p
         dtheta = (ey / d2, -ex / d2)  # ∂θ/∂p; ∂e_ψ/∂ψ = −1
         sech2 = 1.0 - th * th
-        jv = [
-            self.v_max * (self.k_d * sech2 * dd[i] * ce - th * se * dtheta[i]) for i in range(2)
-        ]
+        jv = [self.v_max * (self.k_d * sech2 * dd[i] * ce - th * se * dtheta[i]) for i in range(2)]
         jd = [self.delta_max * ce * dtheta[i] for i in range(2)]
         return np.array(
             [[jv[0], jv[1], self.v_max * th * se], [jd[0], jd[1], -self.delta_max * ce]]

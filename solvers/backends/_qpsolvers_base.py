@@ -18,6 +18,7 @@ from ..problem import ICBFProblem
 from ..registry import register
 from ..solution import ICBFSolution
 
+
 class QpsolversBackend:
     """Solve the explicit QP through ``qpsolvers.solve_problem``.
 

@@ -34,6 +34,7 @@ class _Model:
         lhs = self.p @ self.v
         cons = []
         objective = cp.sum_squares(self.v)
+        self.s: cp.Variable | None = None
         if ns:
             self.s = cp.Variable(ns)
             E = np.zeros((k, ns))
@@ -41,8 +42,6 @@ class _Model:
             lhs = lhs + E @ self.s
             cons.append(self.s >= 0)
             objective = objective + self.rho * cp.sum_squares(self.s)
-        else:
-            self.s = None
         cons.append(lhs >= self.q)
         if self.lo_mask.any():
             cons.append(self.v[np.flatnonzero(self.lo_mask)] >= self.lo)
@@ -61,10 +60,9 @@ class _Model:
         self.problem.solve(**settings)
         if self.problem.status not in ("optimal", "optimal_inaccurate") or self.v.value is None:
             return None
-        parts = [self.v.value]
-        if self.s is not None:
-            parts.append(self.s.value)
-        return np.concatenate(parts)
+        if self.s is None:
+            return np.asarray(self.v.value)
+        return np.concatenate([self.v.value, self.s.value])
 
 
 class CvxpyBackend:

@@ -1,4 +1,7 @@
-"""OSQP (ADMM), through qpsolvers: tight tolerances so the plain QP matches the closed form to 1e-6."""
+"""OSQP (ADMM), through qpsolvers.
+
+Tight tolerances, so the plain QP matches the closed form to 1e-6.
+"""
 
 from __future__ import annotations
 

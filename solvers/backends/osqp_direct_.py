@@ -66,9 +66,7 @@ class OSQPWorkspace:
             indptr.append(len(rows))
         self._Ax = np.ones(len(rows))
         self._Ax[self._p_pos] = problem.p
-        A = sp.csc_matrix(
-            (self._Ax.copy(), np.array(rows), np.array(indptr)), shape=(k + n, n)
-        )
+        A = sp.csc_matrix((self._Ax.copy(), np.array(rows), np.array(indptr)), shape=(k + n, n))
         P = sp.diags(
             np.concatenate([np.full(m, 2.0), np.full(ns, 2.0 * problem.slack_weight)])
         ).tocsc()
@@ -83,6 +81,7 @@ class OSQPWorkspace:
         self._solved = self.solver.constant("OSQP_SOLVED")
         self._inaccurate = self.solver.constant("OSQP_SOLVED_INACCURATE")
         self._infinity = self.solver.constant("OSQP_INFTY")
+        self._max_iter = self.solver.constant("OSQP_MAX_ITER_REACHED")
         # osqp>=1.0 wraps a compiled solver whose update / solve calls skip the
         # wrapper's per-call copies (~15 µs); use it where present.
         self._ext = getattr(self.solver, "_solver", None)
@@ -127,6 +126,11 @@ class OSQPWorkspace:
         message = ""
         if status in (self._solved, self._inaccurate):
             w = x
+        elif status == self._max_iter:
+            # The last iterate is often usable: finalize() accepts it only if it passes
+            # the feasibility check, and the message says it is not certified optimal.
+            w = x
+            message = "OSQP reached its iteration limit; last iterate checked for feasibility"
         else:
             w = None
             message = f"OSQP status: {info.status}"
@@ -141,11 +145,16 @@ class OSQPDirectBackend:
     def __init__(self, settings: dict[str, Any] | None = None, max_workspaces: int = 64) -> None:
         self.settings = dict(SETTINGS if settings is None else settings)
         self.max_workspaces = max_workspaces
+        self._settings_key = tuple(sorted(self.settings.items()))
         self._workspaces: OrderedDict[tuple, OSQPWorkspace] = OrderedDict()
 
-    def workspace(self, problem: ICBFProblem, settings: dict[str, Any]) -> OSQPWorkspace:
+    def workspace(
+        self, problem: ICBFProblem, settings: dict[str, Any], settings_key: tuple | None = None
+    ) -> OSQPWorkspace:
         """The cached workspace for this problem's structure and settings (set up if new)."""
-        key = (problem.structure, tuple(sorted(settings.items())))
+        if settings_key is None:
+            settings_key = tuple(sorted(settings.items()))
+        key = (problem.structure, settings_key)
         ws = self._workspaces.get(key)
         if ws is None:
             ws = OSQPWorkspace(problem, settings)
@@ -157,9 +166,12 @@ class OSQPDirectBackend:
         return ws
 
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
-        settings = {**self.settings, **options} if options else self.settings
+        if options:
+            settings, skey = {**self.settings, **options}, None
+        else:
+            settings, skey = self.settings, self._settings_key
         try:
-            return self.workspace(problem, settings).solve(problem)
+            return self.workspace(problem, settings, skey).solve(problem)
         except Exception as exc:  # a raising back-end is a failed solve, not a crash
             return finalize(
                 problem, None, self.name, 0.0, message=f"OSQP raised {type(exc).__name__}: {exc}"

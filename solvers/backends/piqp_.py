@@ -1,4 +1,7 @@
-"""PIQP (proximal interior point): tight tolerances so the plain QP matches the closed form to 1e-6."""
+"""PIQP (proximal interior point).
+
+Tight tolerances, so the plain QP matches the closed form to 1e-6.
+"""
 
 from __future__ import annotations
 

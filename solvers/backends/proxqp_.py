@@ -1,4 +1,4 @@
-"""ProxQP (proximal augmented Lagrangian), from proxsuite: tight tolerances so the plain QP matches the closed form to 1e-6."""
+"""ProxQP (proximal augmented Lagrangian), from proxsuite, at tight tolerances."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import proxsuite  # noqa: F401  (absent package: this back-end is not registered
 
 from ._qpsolvers_base import register_qpsolvers
 
-SETTINGS = dict(eps_abs=1e-10, eps_rel=0.0)
+# eps_abs = 1e-10 still returned a "solved" point with a KKT residual of 0.3 on one
+# slack instance of the test suite; 1e-12 brings the worst to ~3e-7.
+SETTINGS = dict(eps_abs=1e-12, eps_rel=0.0)
 
 register_qpsolvers("proxqp", SETTINGS, sparse=False)

@@ -1,4 +1,7 @@
-"""SCS (splitting conic solver): tight tolerances so the plain QP matches the closed form to 1e-6."""
+"""SCS (splitting conic solver).
+
+Tight tolerances, so the plain QP matches the closed form to 1e-6.
+"""
 
 from __future__ import annotations
 

@@ -1,0 +1,1 @@
+"""Subcommand modules of the ``safefilter`` command line (each exposes ``main(argv)``)."""

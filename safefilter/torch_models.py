@@ -1,0 +1,133 @@
+"""The torch autograd path: any torch module ``h(x, u)`` gives p and q.
+
+Two layers:
+
+- ``icbf_pq_torch``: batched torch tensors in, ``(h, p, q)`` out, differentiable
+  (``create_graph=True``) so training and verification share one formula;
+- ``TorchBarrier`` / ``TorchDynamics`` / ``TorchPolicy``: numpy adapters that make
+  torch modules fit the filter's protocols (``Barrier.rows``, ``Dynamics``,
+  ``Policy`` with ``jacobian``), so a user's own trained networks plug into
+  ``ICBFFilter`` without our training code.
+
+torch is imported inside this module only; ``import safefilter`` does not load it.
+With ``p = (∂h/∂u)ᵀ`` and ``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))`` (DESIGN §1).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from solvers.exceptions import ProblemError
+
+from .protocols import BarrierRows
+
+__all__ = ["icbf_pq_torch", "TorchBarrier", "TorchDynamics", "TorchPolicy", "apply_gamma"]
+
+
+def apply_gamma(gamma: Any, h: torch.Tensor) -> torch.Tensor:
+    """γ(h) for a float γ₀ (linear) or a callable on tensors."""
+    return gamma(h) if callable(gamma) else float(gamma) * h
+
+
+def _scalar_output(h: torch.Tensor, n: int) -> torch.Tensor:
+    if h.dim() == 2 and h.shape[1] == 1:
+        h = h[:, 0]
+    if tuple(h.shape) != (n,):
+        raise ProblemError(
+            f"h(x, u) must return shape (N,) or (N, 1) with N={n}, got {tuple(h.shape)}"
+        )
+    return h
+
+
+def icbf_pq_torch(
+    h_fn: Any,
+    F_fn: Any,
+    phi_fn: Any,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    gamma: Any = 1.0,
+    create_graph: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Batched ``h`` (N,), ``p`` (N, m), ``q`` (N,) at x (N, n), u (N, m).
+
+    ``h_fn(x, u) -> (N,)``, ``F_fn(x, u) -> (N, n)``, ``phi_fn(x, u) -> (N, m)``:
+    torch modules or plain functions of tensors. ``create_graph=True`` keeps the
+    graph so a loss on p and q can be back-propagated to the parameters of h.
+    """
+    x = x.detach().requires_grad_(True)
+    u = u.detach().requires_grad_(True)
+    h = _scalar_output(h_fn(x, u), x.shape[0])
+    dh_dx, dh_du = torch.autograd.grad(h.sum(), (x, u), create_graph=create_graph)
+    if not create_graph:
+        x, u = x.detach(), u.detach()
+    f = F_fn(x, u)
+    phi = phi_fn(x, u)
+    q = -((dh_dx * f).sum(-1) + (dh_du * phi).sum(-1) + apply_gamma(gamma, h))
+    if not create_graph:
+        h, dh_du, q = h.detach(), dh_du.detach(), q.detach()
+    return h, dh_du, q
+
+
+class TorchBarrier:
+    """A torch module ``h(x (N,n), u (N,m)) -> (N,)`` as a one-row ``Barrier``."""
+
+    def __init__(self, module: Any, dtype: torch.dtype = torch.float32) -> None:
+        self.module = module
+        self.dtype = dtype
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> BarrierRows:
+        """h (1,), dh_dx (1, n), dh_du (1, m) by autograd."""
+        xt = torch.as_tensor(np.asarray(x)[None, :], dtype=self.dtype).requires_grad_(True)
+        ut = torch.as_tensor(np.asarray(u)[None, :], dtype=self.dtype).requires_grad_(True)
+        h = _scalar_output(self.module(xt, ut), 1)
+        gx, gu = torch.autograd.grad(h.sum(), (xt, ut))
+        return BarrierRows(h.detach().double().numpy(), gx.double().numpy(), gu.double().numpy())
+
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Batched h (N,) for x (N, n), u (N, m), no gradients."""
+        with torch.no_grad():
+            h = self.module(
+                torch.as_tensor(x, dtype=self.dtype), torch.as_tensor(u, dtype=self.dtype)
+            )
+        return _scalar_output(h, len(x)).double().numpy()
+
+
+class TorchDynamics:
+    """A torch module ``F(x, u) -> ẋ`` as a numpy ``Dynamics`` (single or batched)."""
+
+    def __init__(self, module: Any, dtype: torch.dtype = torch.float32) -> None:
+        self.module = module
+        self.dtype = dtype
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x)
+        single = x.ndim == 1
+        with torch.no_grad():
+            xt = torch.as_tensor(np.atleast_2d(x), dtype=self.dtype)
+            ut = torch.as_tensor(np.atleast_2d(np.asarray(u)), dtype=self.dtype)
+            f = self.module(xt, ut).double().numpy()
+        return f[0] if single else f
+
+
+class TorchPolicy:
+    """A torch module ``π(x) -> u`` as a numpy ``Policy`` with an autograd ``jacobian``."""
+
+    def __init__(self, module: Any, dtype: torch.dtype = torch.float32) -> None:
+        self.module = module
+        self.dtype = dtype
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x)
+        single = x.ndim == 1
+        with torch.no_grad():
+            u = self.module(torch.as_tensor(np.atleast_2d(x), dtype=self.dtype)).double().numpy()
+        return u[0] if single else u
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """∂π/∂x (m, n) at one x (n,)."""
+        xt = torch.as_tensor(np.asarray(x), dtype=self.dtype)
+        jac = torch.autograd.functional.jacobian(lambda z: self.module(z[None, :])[0], xt)
+        return jac.double().numpy()

@@ -1,0 +1,56 @@
+"""Sampling-based verification of ICBFs with Lipschitz-certified coverage and reports.
+
+``verify_icbf(h, F, phi, x_box, u_box, ...)`` checks, at every point of a grid or a
+Sobol' sample of a box of X × U (batched in torch, chunked so memory stays bounded):
+label agreement, the ICBF condition ``p = 0 ⇒ q ≤ 0`` on S, its bounded form
+``q ≤ v_max‖p‖``, QP feasibility under rate and input bounds, and the paper's
+admissible-input statement; it bounds the margin's Lipschitz constant (weight
+norms and an empirical estimate), certifies grid cells, keeps counterexamples and
+writes ``report.json`` / ``report.html`` (DESIGN §7). Importing this package loads
+torch (it is the verifier's array library); ``import safefilter`` does not.
+"""
+
+from __future__ import annotations
+
+from .api import DEFAULT_GRID_POINTS, system_labels, verify_icbf
+from .certify import CellCertificate, certify_cells
+from .checks import CHECK_DESCRIPTIONS, CHECK_NAMES, CheckSettings, run_checks
+from .lipschitz import (
+    LipschitzBound,
+    empirical_lipschitz,
+    margin_lipschitz_bound,
+    network_gradient_lipschitz,
+    network_lipschitz,
+)
+from .report import VerificationReport, read_report
+from .samplers import (
+    GridSampler,
+    ProductBox,
+    SobolSampler,
+    UniformSampler,
+    VerificationWarning,
+)
+
+__all__ = [
+    "CHECK_DESCRIPTIONS",
+    "CHECK_NAMES",
+    "CellCertificate",
+    "CheckSettings",
+    "DEFAULT_GRID_POINTS",
+    "GridSampler",
+    "LipschitzBound",
+    "ProductBox",
+    "SobolSampler",
+    "UniformSampler",
+    "VerificationReport",
+    "VerificationWarning",
+    "certify_cells",
+    "empirical_lipschitz",
+    "margin_lipschitz_bound",
+    "network_gradient_lipschitz",
+    "network_lipschitz",
+    "read_report",
+    "run_checks",
+    "system_labels",
+    "verify_icbf",
+]
