@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..integral_law import TrackingLaw
 from ..protocols import BarrierRows
 from ..sets import Ball, Box
 from .obstacles import PAPER_VEHICLE_OBSTACLES, Obstacles
@@ -62,6 +63,10 @@ class Vehicle:
     def analytic_barrier(self, alpha: float = 5.0, margin: float = 1e-4) -> VehicleBarrier:
         """Obstacle rows and the input-ball row (DESIGN §4)."""
         return VehicleBarrier(self, alpha=alpha, margin=margin)
+
+    def tracking_law(self, gain: float = 10.0) -> TrackingLaw:
+        """``u̇ = φ(x,u) + v`` with φ tracking the go-to-goal nominal ``VehicleGoToGoal``."""
+        return TrackingLaw(VehicleGoToGoal(goal=self.goal), self.dynamics, gain=gain)
 
     def sample_initial_states(self, count: int, rng: np.random.Generator) -> np.ndarray:
         """Positions uniform in [0,1]², heading in [−π, π); redrawn within 0.05 of an obstacle."""
