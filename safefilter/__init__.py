@@ -25,13 +25,17 @@ from .integrators import euler_step, rk4_step
 from .protocols import Barrier, BarrierRows, ClassK, Dynamics, IntegralLaw, Policy
 from .sets import Ball, Box
 from .simulation import Metrics, Trajectory, simulate, trajectory_metrics
+from .supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from .systems import (
     AdaptiveCruiseControl,
     DoubleIntegrator,
     Obstacles,
+    Quadrotor,
+    QuadrotorPendulum,
     Vehicle,
     VehicleBarrier,
     VehicleGoToGoal,
+    make_system,
 )
 
 __version__ = "0.1.0"
@@ -43,10 +47,12 @@ __all__ = [
     "BarrierRows",
     "Box",
     "ClassK",
+    "DeadlockSupervisor",
     "CubicClassK",
     "DoubleIntegrator",
     "Dynamics",
     "FilterResult",
+    "GoalSwitchingPolicy",
     "ICBFFilter",
     "InfeasibleError",
     "IntegralLaw",
@@ -54,6 +60,8 @@ __all__ = [
     "Metrics",
     "Obstacles",
     "Policy",
+    "Quadrotor",
+    "QuadrotorPendulum",
     "ProblemError",
     "SafeFilterError",
     "SimpleTrackingLaw",
@@ -67,6 +75,7 @@ __all__ = [
     "__version__",
     "cbf_row",
     "euler_step",
+    "make_system",
     "p_q",
     "policy_jacobian",
     "rk4_step",

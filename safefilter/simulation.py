@@ -36,6 +36,7 @@ class Trajectory:
     plant_time: float
     statuses: list[str] = field(default_factory=list)
     reached_step: int | None = None
+    fallback_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,8 @@ class Metrics:
     ``collisions`` steps with a position inside an obstacle; ``input_violations``
     steps with u outside U (tolerance 1e-9); ``min_clearance`` (m);
     ``controller_time`` and ``plant_time`` in seconds; ``fallbacks`` steps whose
-    solve fell back; ``status_counts`` per solver status.
+    controller said so (``info.fallback``: a filter fallback, an NMPC safe stop);
+    ``status_counts`` per status.
     """
 
     success: bool
@@ -93,6 +95,7 @@ def simulate(
     steps = int(round(horizon / dt))
     states, inputs, ctrl_times, statuses = [x.copy()], [], [], []
     plant = 0.0
+    fallback_steps = 0
     reached = None
     goal = np.asarray(system.goal, dtype=float)
     h = dt / substeps
@@ -102,6 +105,7 @@ def simulate(
         ctrl_times.append(time.perf_counter() - t0)
         status = getattr(info, "status", None)
         statuses.append("" if status is None else str(status))
+        fallback_steps += bool(getattr(info, "fallback", False))
         u = np.asarray(u_next, dtype=float)
         t1 = time.perf_counter()
         for _ in range(substeps):
@@ -122,6 +126,7 @@ def simulate(
         plant_time=plant,
         statuses=statuses,
         reached_step=reached,
+        fallback_steps=fallback_steps,
     )
 
 
@@ -152,7 +157,6 @@ def trajectory_metrics(
         else np.ones(0, bool)
     )
     counts = Counter(traj.statuses)
-    fallback_names = {"infeasible", "solver-failed", "fallback"}
     return Metrics(
         success=traj.reached_step is not None,
         time_to_goal=None if traj.reached_step is None else float(traj.times[traj.reached_step]),
@@ -162,6 +166,6 @@ def trajectory_metrics(
         min_clearance=float(clearance.min()),
         controller_time=float(traj.controller_times.sum()),
         plant_time=float(traj.plant_time),
-        fallbacks=int(sum(c for s, c in counts.items() if s in fallback_names)),
+        fallbacks=int(traj.fallback_steps),
         status_counts=dict(counts),
     )

@@ -6,6 +6,9 @@ from .acc import ACCBarrier, AdaptiveCruiseControl
 from .base import PositionGoalSystem
 from .double_integrator import DoubleIntegrator, DoubleIntegratorBarrier
 from .obstacles import PAPER_VEHICLE_OBSTACLES, Obstacles, random_layout
+from .quadrotor import HighOrderObstacleBarrier, Quadrotor, QuadrotorGoToGoal
+from .quadrotor_pendulum import QuadrotorPendulum
+from .registry import SYSTEM_NAMES, make_system
 from .vehicle import Vehicle, VehicleBarrier, VehicleGoToGoal
 
 __all__ = [
@@ -13,11 +16,17 @@ __all__ = [
     "AdaptiveCruiseControl",
     "DoubleIntegrator",
     "DoubleIntegratorBarrier",
+    "HighOrderObstacleBarrier",
     "Obstacles",
     "PAPER_VEHICLE_OBSTACLES",
     "PositionGoalSystem",
+    "Quadrotor",
+    "QuadrotorGoToGoal",
+    "QuadrotorPendulum",
+    "SYSTEM_NAMES",
     "Vehicle",
     "VehicleBarrier",
     "VehicleGoToGoal",
+    "make_system",
     "random_layout",
 ]

@@ -136,20 +136,28 @@ class VehicleBarrier:
 
 @dataclass(frozen=True, eq=False)
 class VehicleGoToGoal:
-    """A simple nominal controller that drives (and reverses) towards the goal.
+    """A simple nominal controller that drives (or reverses) towards the goal.
 
     With ``e = g − p``, ``θ = atan2(e_y, e_x)`` and heading error ``e_ψ = θ − ψ``::
 
         v = v_max tanh(k_d ‖e‖) cos e_ψ,     δ = δ_max sin e_ψ
 
+    Forward when the goal is ahead, reversing when it is behind; on each branch
+    the steering turns the front (or the back) towards the goal.
     ‖π(x)‖ ≤ √(v_max² + δ_max²) < 0.5 with the defaults. Obstacles are ignored:
     they are the filter's job. ``jacobian`` is exact (for φ's ∂π/∂x·F).
+
+    A car-like vehicle cannot turn without moving (ψ̇ ∝ v), and no continuous
+    static feedback brings it to a point from every heading (Brockett's
+    condition): with the goal abeam and closer than the turning radius this
+    law stalls. ``safefilter.supervisor.DeadlockSupervisor`` detects such stalls
+    and steers out of them.
     """
 
     goal: np.ndarray = field(default_factory=lambda: np.zeros(2))
     v_max: float = 0.35
     delta_max: float = 0.35
-    k_d: float = 3.0
+    k_d: float = 6.0
 
     def _parts(self, x: np.ndarray) -> tuple:
         ex, ey = float(self.goal[0] - x[0]), float(self.goal[1] - x[1])

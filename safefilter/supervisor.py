@@ -1,0 +1,273 @@
+"""A deadlock supervisor above the filter, for position-goal systems (DESIGN §4).
+
+A min-norm filter with a myopic nominal stalls in front of an obstacle: for
+the vehicle the obstacle rows have ``∂h/∂δ = 0``, so the filter can only brake,
+and ``ψ̇ ∝ v`` freezes the heading. The cure belongs above the filter. This
+supervisor watches the closed loop and, when it detects a stall, moves the
+nominal's goal to an escape subgoal for a while:
+
+- **detect**: the filter has been correcting the input (``‖v‖ > v_tol``) while
+  the position moved less than ``stall_speed·Δt`` per step, for ``patience``
+  consecutive steps;
+- **escape**: the goal direction ``g − p`` is rotated by ±``angle`` about the
+  vertical axis (in the X–Y plane; altitude is kept in 3-D). The side is chosen
+  by a short straight look-ahead: each candidate subgoal's segment from ``p``
+  is sampled, and the side with the larger minimum clearance to the obstacles
+  wins (ties: rotate away from the nearest obstacle). DESIGN's prototype used a
+  fixed 135° turn for 20 steps, tuned to its scene;
+- **resume**: after ``duration`` steps the true goal is restored.
+
+The nominal policy must expose its goal as a ``goal`` field (a dataclass, such
+as ``VehicleGoToGoal``); the supervisor swaps it with ``dataclasses.replace``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from solvers.exceptions import ProblemError
+
+__all__ = ["GoalSwitchingPolicy", "DeadlockSupervisor", "SupervisorInfo"]
+
+
+class GoalSwitchingPolicy:
+    """A nominal policy whose goal the supervisor can move: ``π(x)`` with a mutable goal.
+
+    Wraps a dataclass policy with a ``goal`` field; forwards ``__call__`` and
+    ``jacobian`` to the current copy.
+    """
+
+    def __init__(self, policy: Any) -> None:
+        if not dataclasses.is_dataclass(policy) or not hasattr(policy, "goal"):
+            raise ProblemError(
+                "policy must be a dataclass with a 'goal' field, e.g. VehicleGoToGoal"
+            )
+        self.base: Any = policy
+        self.current: Any = policy
+
+    @property
+    def goal(self) -> np.ndarray:
+        """The goal the policy steers to now."""
+        return np.asarray(self.current.goal, dtype=float)
+
+    def set_goal(self, goal: np.ndarray | None) -> None:
+        """Steer to ``goal``; None restores the original goal."""
+        self.current = self.base if goal is None else dataclasses.replace(self.base, goal=goal)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.current(x)
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """∂π/∂x of the current policy."""
+        from .integral_law import policy_jacobian
+
+        return policy_jacobian(self.current, x)
+
+
+@dataclass(frozen=True)
+class SupervisorInfo:
+    """What one supervised step did: the filter's result and the supervisor's mode."""
+
+    status: str
+    filter_result: Any
+    escaping: bool
+    stalled_steps: int
+    escapes: int
+
+    @property
+    def fallback(self) -> bool:
+        """True when the filter's step fell back."""
+        return bool(self.filter_result.fallback)
+
+
+class DeadlockSupervisor:
+    """Controller ``(x, u) -> (u_next, info)``: an ICBFFilter with deadlock escapes.
+
+    Parameters
+    ----------
+    system : position-goal system (``position``, ``obstacles``, ``goal``)
+    filt : ICBFFilter whose law's policy is ``policy``
+    policy : GoalSwitchingPolicy
+    dt : float
+        Control period (s).
+    stall_speed : float
+        Speed below which the vehicle counts as stalled (m/s).
+    patience : int
+        Consecutive stalled, filter-active steps before an escape.
+    angle : float
+        Escape rotation of the goal direction (rad).
+    duration : int
+        Steps spent on the escape subgoal.
+    subgoal_distance : float
+        Distance of the escape subgoal from the current position (m).
+    look_ahead : bool
+        Pick the side by the look-ahead clearance (True) or always away from the
+        nearest obstacle (False, the prototype's rule).
+    """
+
+    def __init__(
+        self,
+        system: Any,
+        filt: Any,
+        policy: GoalSwitchingPolicy,
+        *,
+        dt: float,
+        stall_speed: float = 0.05,
+        patience: int = 5,
+        angle: float = math.radians(135.0),
+        duration: int = 20,
+        subgoal_distance: float = 0.4,
+        look_ahead: bool = True,
+        v_tol: float = 1e-6,
+        escape_near_goal: bool = True,
+        near_goal: float = 0.3,
+        clearance: float = 0.03,
+        candidate_angles: tuple[float, ...] = (135.0,),
+        side: str = "ccw",
+    ) -> None:
+        if patience < 1 or duration < 1:
+            raise ProblemError(f"patience and duration must be >= 1, got {patience}, {duration}")
+        if not (0 < angle < math.pi):
+            raise ProblemError(f"angle must be in (0, π) rad, got {angle}")
+        self.system = system
+        self.filt = filt
+        self.policy = policy
+        self.dt = float(dt)
+        self.stall_speed = float(stall_speed)
+        self.patience = int(patience)
+        self.angle = float(angle)
+        self.duration = int(duration)
+        self.subgoal_distance = float(subgoal_distance)
+        self.look_ahead = bool(look_ahead)
+        self.v_tol = float(v_tol)
+        self.escape_near_goal = bool(escape_near_goal)
+        self.near_goal = float(near_goal)
+        self.clearance = float(clearance)
+        self.candidate_angles = tuple(float(a) for a in candidate_angles)
+        if side not in ("look-ahead", "ccw", "cw"):
+            raise ProblemError(f"side must be 'look-ahead', 'ccw' or 'cw', got {side!r}")
+        self.side = side
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history and restore the true goal (call between trajectories)."""
+        self.policy.set_goal(None)
+        self._last_position: np.ndarray | None = None
+        self._stalled = 0
+        self._escape_left = 0
+        self._sides: dict[int, float] = {}
+        self.escapes = 0
+
+    def _segment_clearance(self, a: np.ndarray, b: np.ndarray, z: np.ndarray) -> float:
+        """Least obstacle clearance along the planar segment a → b (at height z in 3-D)."""
+        obs = self.system.obstacles
+        # Skip the first fifth: a stalled vehicle sits on an obstacle's boundary.
+        s = np.linspace(0.2, 1.0, 16)[:, None]
+        pts = np.zeros((16, obs.dim))
+        pts[:, :2] = a + s * (b - a)
+        if obs.dim > 2:
+            pts[:, 2:] = z
+        return float(obs.clearance(pts).min())
+
+    def _escape_goal(self, p: np.ndarray) -> np.ndarray:
+        """The escape subgoal, by a one-waypoint look-ahead in the X–Y plane.
+
+        Candidates: the goal direction rotated by ±30°…±150° at two distances.
+        A candidate must be reachable in a straight line with ``clearance``
+        margin; the one minimising ``|p→s| + |s→g|`` wins, with a penalty of
+        1 m when the segment s → g is blocked. Without look-ahead, the fixed
+        ``angle`` rotation away from the nearest obstacle (the prototype's rule).
+        """
+        goal = np.asarray(self.policy.base.goal, dtype=float)[:2]
+        p2 = p[:2]
+        z = p[2 : self.system.obstacles.dim]
+        d = goal - p2
+        norm = float(np.linalg.norm(d))
+        d = d / norm if norm > 1e-9 else np.array([1.0, 0.0])
+
+        def rotate(a: float) -> np.ndarray:
+            return np.array(
+                [d[0] * math.cos(a) - d[1] * math.sin(a), d[0] * math.sin(a) + d[1] * math.cos(a)]
+            )
+
+        if not self.look_ahead:
+            obs = self.system.obstacles
+            nearest = int(np.argmin(np.linalg.norm(obs.centers[:, :2] - p2, axis=1)))
+            to_obs = obs.centers[nearest, :2] - p2
+            away = -1.0 if d[0] * to_obs[1] - d[1] * to_obs[0] > 0 else 1.0
+            sub = p2 + self.subgoal_distance * rotate(away * self.angle)
+        else:
+            # Keep the side chosen at the first escape from this obstacle: alternating
+            # sides on repeated stalls sends the vehicle back into the same dead end.
+            obs = self.system.obstacles
+            nearest = int(np.argmin(np.linalg.norm(obs.centers[:, :2] - p2, axis=1) - obs.radii))
+            if self.side in ("ccw", "cw"):
+                sides: tuple[float, ...] = (1.0 if self.side == "ccw" else -1.0,)
+            elif nearest in self._sides:
+                sides = (self._sides[nearest],)
+            else:
+                sides = (1.0, -1.0)
+            cands = [
+                (sign, p2 + dist * rotate(sign * math.radians(deg)))
+                for deg in self.candidate_angles
+                for sign in sides
+                for dist in (0.6 * self.subgoal_distance, self.subgoal_distance)
+            ]
+            best, (side, sub) = np.inf, cands[0]
+            for sign, cand in cands:
+                dist = float(np.linalg.norm(cand - p2))
+                if self._segment_clearance(p2, cand, z) < self.clearance:
+                    continue
+                score = dist + float(np.linalg.norm(goal - cand))
+                if self._segment_clearance(cand, goal, z) < self.clearance:
+                    score += 1.0
+                if score < best:
+                    best, side, sub = score, sign, cand
+            self._sides.setdefault(nearest, side)
+        out = p.copy()
+        out[:2] = sub
+        return out
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, SupervisorInfo]:
+        p = np.asarray(self.system.position(np.asarray(x, dtype=float)), dtype=float)
+        if self._escape_left > 0:
+            self._escape_left -= 1
+            reached = float(np.linalg.norm(p[:2] - self.policy.goal[:2])) < 0.05
+            if self._escape_left == 0 or reached:
+                self._escape_left = 0
+                self.policy.set_goal(None)
+        u_next, res = self.filt.step(x, u)
+        moved = (
+            np.inf
+            if self._last_position is None
+            else float(np.linalg.norm(p - self._last_position))
+        )
+        self._last_position = p
+        correcting = float(np.abs(res.v).max()) > self.v_tol
+        goal = np.asarray(self.policy.base.goal, dtype=float)
+        near_goal = float(np.linalg.norm(p[: goal.size] - goal)) < self.near_goal
+        blocked = correcting or (near_goal and self.escape_near_goal)
+        if self._escape_left == 0 and blocked and moved < self.stall_speed * self.dt:
+            self._stalled += 1
+        else:
+            self._stalled = 0
+        if self._stalled >= self.patience:
+            self.policy.set_goal(self._escape_goal(p)[: goal.size])
+            self._escape_left = self.duration
+            self._stalled = 0
+            self.escapes += 1
+        info = SupervisorInfo(
+            status=str(res.status),
+            filter_result=res,
+            escaping=self._escape_left > 0,
+            stalled_steps=self._stalled,
+            escapes=self.escapes,
+        )
+        return u_next, info
+
+    step = __call__

@@ -1,0 +1,87 @@
+"""The deadlock supervisor: detection, escape geometry, and its effect in closed loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import safefilter as sf
+from safefilter.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from solvers import ProblemError
+
+
+def _supervised(**kw):
+    veh = sf.Vehicle()
+    policy = GoalSwitchingPolicy(sf.VehicleGoToGoal())
+    filt = sf.ICBFFilter(
+        veh.dynamics,
+        veh.analytic_barrier(),
+        sf.TrackingLaw(policy, veh.dynamics),
+        dt=0.1,
+        gamma=5.0,
+    )
+    return veh, filt, policy, DeadlockSupervisor(veh, filt, policy, dt=0.1, **kw)
+
+
+def test_goal_switching_policy_swaps_and_restores_goal() -> None:
+    policy = GoalSwitchingPolicy(sf.VehicleGoToGoal())
+    x = np.array([0.5, 0.5, 0.0])
+    base = policy(x)
+    policy.set_goal(np.array([1.0, 1.0]))
+    assert np.allclose(policy.goal, [1.0, 1.0]) and not np.allclose(policy(x), base)
+    assert np.allclose(
+        policy.jacobian(x), sf.VehicleGoToGoal(goal=np.array([1.0, 1.0])).jacobian(x)
+    )
+    policy.set_goal(None)
+    assert np.allclose(policy(x), base)
+    with pytest.raises(ProblemError, match="goal"):
+        GoalSwitchingPolicy(lambda x: x)
+
+
+def test_escape_subgoal_is_rotated_goal_direction_at_the_set_distance() -> None:
+    veh, _, policy, sup = _supervised(look_ahead=False, angle=math.radians(135.0))
+    p = np.array([0.4, 0.55, math.pi])  # east of the obstacle at (0.25, 0.55)
+    sub = sup._escape_goal(p)
+    d = -p[:2] / np.linalg.norm(p[:2])
+    step = sub[:2] - p[:2]
+    assert np.isclose(np.linalg.norm(step), sup.subgoal_distance)
+    cos = step @ d / np.linalg.norm(step)
+    assert np.isclose(cos, math.cos(math.radians(135.0)))
+
+
+def test_stall_in_front_of_obstacle_triggers_escape_and_stays_safe() -> None:
+    veh, _, _, sup = _supervised()
+    # Facing the obstacle at (0.25, 0.55) head-on with the goal behind it: a deadlock start.
+    x0 = np.array([0.25, 0.85, -math.pi / 2])
+    traj = sf.simulate(veh, sup, x0, horizon=10.0, dt=0.1)
+    m = sf.trajectory_metrics(veh, traj)
+    assert sup.escapes >= 1
+    assert m.collisions == 0 and m.input_violations == 0
+
+
+def test_supervisor_improves_success_over_plain_filter_on_seeded_starts() -> None:
+    veh, filt, _, sup = _supervised()
+    plain = sf.ICBFFilter(
+        veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1, gamma=5.0
+    )
+    x0s = veh.sample_initial_states(20, np.random.default_rng(3))
+    ok_plain = ok_sup = 0
+    for x0 in x0s:
+        ok_plain += sf.trajectory_metrics(veh, sf.simulate(veh, plain.step, x0)).success
+        sup.reset()
+        m = sf.trajectory_metrics(veh, sf.simulate(veh, sup, x0))
+        assert m.collisions == 0 and m.input_violations == 0
+        ok_sup += m.success
+    assert ok_sup > ok_plain
+
+
+def test_bad_supervisor_settings_raise() -> None:
+    veh, filt, policy, _ = _supervised()
+    with pytest.raises(ProblemError, match="patience"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, patience=0)
+    with pytest.raises(ProblemError, match="angle"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, angle=4.0)
+    with pytest.raises(ProblemError, match="side"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, side="left")
