@@ -7,6 +7,8 @@ PIP := $(PY) -m pip
 # The CPU wheel of torch; plain `torch` would pull a multi-GB CUDA build.
 TORCH := torch==2.13.0
 OUT ?= out
+# Installed without their declared dependencies (see pyproject.toml, extra "baselines").
+NO_DEPS_BASELINES := extremitypathfinder==2.7.2 gym-collision-avoidance==0.0.3
 
 .PHONY: demo test lint typecheck pytest bench clean
 
@@ -18,7 +20,8 @@ $(VENV)/.stamp-demo: pyproject.toml
 	touch $@
 
 $(VENV)/.stamp-dev: pyproject.toml $(VENV)/.stamp-demo
-	$(PIP) install -q -e '.[qp,plot,learning,dev]'
+	$(PIP) install -q -e '.[qp,plot,learning,dev,baselines]'
+	$(PIP) install -q --no-deps $(NO_DEPS_BASELINES)
 	touch $@
 
 demo: $(VENV)/.stamp-demo
