@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("learning.commands", "closed loop with the learned filter"),
     "verify": ("safefilter.commands.verify", "sampling-based ICBF verification report"),
     "solvers": ("safefilter.commands.solver_study", "QP solver comparison study"),
+    "benchmark": ("safefilter.commands.benchmark", "the paper's Tables 1–2 against baselines"),
 }
 
 

@@ -38,35 +38,74 @@ __all__ = ["GoalSwitchingPolicy", "DeadlockSupervisor", "SupervisorInfo"]
 class GoalSwitchingPolicy:
     """A nominal policy whose goal the supervisor can move: ``π(x)`` with a mutable goal.
 
-    Wraps a dataclass policy with a ``goal`` field; forwards ``__call__`` and
-    ``jacobian`` to the current copy.
+    A dataclass policy with a ``goal`` field (``VehicleGoToGoal``) gets its goal
+    replaced. Any other policy — a learned π_θ trained to reach ``goal`` —
+    is steered to a subgoal ``s`` by shifting its position input,
+    ``π_s(x) = π(x − E(s − goal))`` with E embedding a position into the state
+    (``position_index``); exact for a translation-invariant go-to-goal law, an
+    approximation for a learned one (the shifted state must stay near its
+    training data). ``__call__`` and ``jacobian`` follow the current goal.
     """
 
-    def __init__(self, policy: Any) -> None:
-        if not dataclasses.is_dataclass(policy) or not hasattr(policy, "goal"):
-            raise ProblemError(
-                "policy must be a dataclass with a 'goal' field, e.g. VehicleGoToGoal"
-            )
+    def __init__(self, policy: Any, goal: Any = None, position_index: Any = None) -> None:
         self.base: Any = policy
+        self._replace = dataclasses.is_dataclass(policy) and hasattr(policy, "goal")
+        if self._replace:
+            self._goal = np.asarray(policy.goal, dtype=float)
+        else:
+            if goal is None or position_index is None:
+                raise ProblemError(
+                    "a policy without a 'goal' field needs goal= and position_index= "
+                    "(the state indices of the position)"
+                )
+            self._goal = np.asarray(goal, dtype=float)
+            self._index = np.asarray(position_index, dtype=int)
+            if self._index.shape != self._goal.shape:
+                raise ProblemError(
+                    f"position_index must have the goal's shape {self._goal.shape}, "
+                    f"got {self._index.shape}"
+                )
         self.current: Any = policy
+        self._shift: np.ndarray | None = None
 
     @property
     def goal(self) -> np.ndarray:
         """The goal the policy steers to now."""
-        return np.asarray(self.current.goal, dtype=float)
+        if self._replace:
+            return np.asarray(self.current.goal, dtype=float)
+        return self._goal if self._shift is None else self._goal + self._shift
+
+    @property
+    def base_goal(self) -> np.ndarray:
+        """The original goal."""
+        return self._goal
 
     def set_goal(self, goal: np.ndarray | None) -> None:
         """Steer to ``goal``; None restores the original goal."""
-        self.current = self.base if goal is None else dataclasses.replace(self.base, goal=goal)
+        if self._replace:
+            self.current = self.base if goal is None else dataclasses.replace(self.base, goal=goal)
+        else:
+            self._shift = None if goal is None else np.asarray(goal, dtype=float) - self._goal
+
+    def _shifted(self, x: np.ndarray) -> np.ndarray:
+        if self._shift is None:
+            return x
+        xs = np.array(x, dtype=float, copy=True)
+        xs[self._index] -= self._shift
+        return xs
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return self.current(x)
+        if self._replace:
+            return self.current(x)
+        return self.base(self._shifted(x))
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """∂π/∂x of the current policy."""
         from .integral_law import policy_jacobian
 
-        return policy_jacobian(self.current, x)
+        if self._replace:
+            return policy_jacobian(self.current, x)
+        return policy_jacobian(self.base, self._shifted(x))
 
 
 @dataclass(frozen=True)
@@ -183,7 +222,7 @@ class DeadlockSupervisor:
         1 m when the segment s → g is blocked. Without look-ahead, the fixed
         ``angle`` rotation away from the nearest obstacle (the prototype's rule).
         """
-        goal = np.asarray(self.policy.base.goal, dtype=float)[:2]
+        goal = np.asarray(self.policy.base_goal, dtype=float)[:2]
         p2 = p[:2]
         z = p[2 : self.system.obstacles.dim]
         d = goal - p2
@@ -249,7 +288,7 @@ class DeadlockSupervisor:
         )
         self._last_position = p
         correcting = float(np.abs(res.v).max()) > self.v_tol
-        goal = np.asarray(self.policy.base.goal, dtype=float)
+        goal = np.asarray(self.policy.base_goal, dtype=float)
         near_goal = float(np.linalg.norm(p[: goal.size] - goal)) < self.near_goal
         blocked = correcting or (near_goal and self.escape_near_goal)
         if self._escape_left == 0 and blocked and moved < self.stall_speed * self.dt:

@@ -40,6 +40,20 @@ def test_goal_switching_policy_swaps_and_restores_goal() -> None:
         GoalSwitchingPolicy(lambda x: x)
 
 
+def test_shifted_policy_equals_goal_replacement_for_translation_invariant_law() -> None:
+    nominal = sf.VehicleGoToGoal()
+    shifted = GoalSwitchingPolicy(lambda x: nominal(x), goal=np.zeros(2), position_index=[0, 1])
+    replaced = GoalSwitchingPolicy(nominal)
+    sub = np.array([0.3, -0.2])
+    shifted.set_goal(sub)
+    replaced.set_goal(sub)
+    x = np.array([0.7, 0.4, 1.0])
+    assert np.allclose(shifted(x), replaced(x)) and np.allclose(shifted.goal, sub)
+    assert np.allclose(shifted.jacobian(x), replaced.jacobian(x), atol=1e-6)
+    shifted.set_goal(None)
+    assert np.allclose(shifted(x), nominal(x))
+
+
 def test_escape_subgoal_is_rotated_goal_direction_at_the_set_distance() -> None:
     veh, _, policy, sup = _supervised(look_ahead=False, angle=math.radians(135.0))
     p = np.array([0.4, 0.55, math.pi])  # east of the obstacle at (0.25, 0.55)

@@ -64,6 +64,10 @@ class Vehicle:
         """Obstacle rows and the input-ball row (DESIGN §4)."""
         return VehicleBarrier(self, alpha=alpha, margin=margin)
 
+    def nominal(self) -> VehicleGoToGoal:
+        """The go-to-goal nominal policy π(x) (obstacles ignored)."""
+        return VehicleGoToGoal(goal=self.goal)
+
     def tracking_law(self, gain: float = 10.0) -> TrackingLaw:
         """``u̇ = φ(x,u) + v`` with φ tracking the go-to-goal nominal ``VehicleGoToGoal``."""
         return TrackingLaw(VehicleGoToGoal(goal=self.goal), self.dynamics, gain=gain)

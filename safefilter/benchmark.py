@@ -1,0 +1,300 @@
+"""The benchmark harness of DESIGN §5: same starts and layout for every method,
+per-start records (so a rerun resumes), a paper-style table, a CSV and figures.
+
+Methods are built by a picklable ``builder(method) -> controller`` so that the
+starts can run over local processes. Each record holds DESIGN §5's metrics of
+one (method, start) and the planar positions for the trajectory figure.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .simulation import simulate, trajectory_metrics
+
+__all__ = [
+    "PAPER_TABLES",
+    "run_method",
+    "summarize",
+    "write_report",
+    "load_records",
+]
+
+PAPER_TABLES: dict[str, dict[str, tuple[float, float]]] = {
+    "vehicle": {
+        "NMPC": (5.562, 4.583),
+        "ORCA-MAPF": (1.373, 6.839),
+        "CADRL": (0.837, 5.683),
+        "Ours": (0.736, 4.631),
+    },
+    "quadrotor_pendulum": {
+        "NMPC": (10.242, 15.232),
+        "ORCA-MAPF": (2.328, 21.281),
+        "CADRL": (2.181, 19.283),
+        "Ours": (1.550, 15.672),
+    },
+}
+"""The paper's Tables 1–2: (computation time per trajectory s, cost) per method."""
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _record(
+    system: Any, controller: Any, x0: np.ndarray, horizon: float, dt: float, goal_tolerance: float
+) -> dict[str, Any]:
+    if hasattr(controller, "reset"):
+        controller.reset()
+    controller(np.asarray(x0, dtype=float), np.zeros(system.input_dim))  # warm-up, not timed
+    if hasattr(controller, "reset"):
+        controller.reset()
+    traj = simulate(system, controller, x0, horizon=horizon, dt=dt, goal_tolerance=goal_tolerance)
+    met = trajectory_metrics(system, traj).as_dict()
+    met["steps"] = len(traj.inputs)
+    met["finite"] = bool(np.isfinite(traj.states).all())
+    met["max_input_norm"] = (
+        float(np.linalg.norm(traj.inputs - system.input_set.center, axis=-1).max())
+        if len(traj.inputs)
+        else 0.0
+    )
+    met["positions"] = np.round(system.position(traj.states), 5).tolist()
+    return met
+
+
+def _worker(args: tuple) -> tuple[int, dict[str, Any]]:
+    builder, method, index, x0, horizon, dt, tol = args
+    system, controller = builder(method)
+    return index, _record(system, controller, x0, horizon, dt, tol)
+
+
+def run_method(
+    builder: Callable[[str], tuple[Any, Any]],
+    method: str,
+    starts: np.ndarray,
+    out_dir: Path,
+    *,
+    horizon: float = 10.0,
+    dt: float = 0.1,
+    goal_tolerance: float = 0.05,
+    workers: int = 1,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run ``method`` from every start; records already in ``out_dir`` are reused.
+
+    ``builder(method) -> (system, controller)`` must be picklable for
+    ``workers > 1`` (a module-level function). Records go to
+    ``out_dir/<method>/start_<i>.json``, written atomically.
+    """
+    folder = Path(out_dir) / method
+    todo = [i for i in range(len(starts)) if not (folder / f"start_{i:04d}.json").exists()]
+    jobs = [(builder, method, i, starts[i], horizon, dt, goal_tolerance) for i in todo]
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover
+
+        def tqdm(x, **_):  # type: ignore[no-redef]
+            return x
+
+    bar = tqdm(total=len(jobs), desc=method, disable=not progress or not jobs, leave=False)
+    if workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for index, rec in pool.map(_worker, jobs, chunksize=max(1, len(jobs) // (4 * workers))):
+                _atomic_write(folder / f"start_{index:04d}.json", json.dumps(rec))
+                bar.update()
+    else:
+        for job in jobs:
+            index, rec = _worker(job)
+            _atomic_write(folder / f"start_{index:04d}.json", json.dumps(rec))
+            bar.update()
+    bar.close()
+    return load_records(out_dir, method, len(starts))
+
+
+def load_records(out_dir: Path, method: str, count: int) -> list[dict[str, Any]]:
+    """The saved records of ``method`` for starts 0..count-1."""
+    folder = Path(out_dir) / method
+    return [json.loads((folder / f"start_{i:04d}.json").read_text()) for i in range(count)]
+
+
+def summarize(
+    records: dict[str, list[dict[str, Any]]], reference: str | None = None
+) -> list[dict[str, Any]]:
+    """One row per method; costs also on the starts both it and ``reference`` complete."""
+    ref = records.get(reference) if reference else None
+    rows = []
+    for method, recs in records.items():
+        t = np.array([r["controller_time"] for r in recs])
+        ok = np.array([r["success"] for r in recs])
+        cost = np.array([r["cost"] for r in recs])
+        row: dict[str, Any] = {
+            "method": method,
+            "starts": len(recs),
+            "time_mean_s": float(t.mean()),
+            "time_std_s": float(t.std()),
+            "time_per_step_ms": 1e3 * float(t.sum() / max(1, sum(r["steps"] for r in recs))),
+            "success": int(ok.sum()),
+            "success_rate": float(ok.mean()),
+            "collision_steps": int(sum(r["collisions"] for r in recs)),
+            "collision_trajectories": int(sum(r["collisions"] > 0 for r in recs)),
+            "input_violation_steps": int(sum(r["input_violations"] for r in recs)),
+            "min_clearance": float(min(r["min_clearance"] for r in recs)),
+            "cost_mean_successful": float(cost[ok].mean()) if ok.any() else math.nan,
+            "cost_mean_all": float(cost.mean()),
+            "plant_time_mean_s": float(np.mean([r["plant_time"] for r in recs])),
+            "fallback_steps": int(sum(r["fallbacks"] for r in recs)),
+            "non_finite": int(sum(not r["finite"] for r in recs)),
+        }
+        if ref is not None:
+            both = ok & np.array([r["success"] for r in ref])
+            ref_cost = np.array([r["cost"] for r in ref])
+            ref_t = np.array([r["controller_time"] for r in ref])
+            row["both_complete"] = int(both.sum())
+            row["cost_ratio_both"] = (
+                float(cost[both].mean() / ref_cost[both].mean()) if both.any() else math.nan
+            )
+            row["time_ratio"] = float(t.mean() / ref_t.mean()) if ref_t.mean() > 0 else math.nan
+        rows.append(row)
+    return rows
+
+
+def _fmt(x: Any, spec: str = ".3f") -> str:
+    if isinstance(x, float):
+        return "—" if math.isnan(x) else format(x, spec)
+    return str(x)
+
+
+def to_markdown(
+    rows: Sequence[dict[str, Any]], system: str, reference: str | None, paper_names: dict[str, str]
+) -> str:
+    """The paper-style table plus safety columns and the paper's ratios to NMPC."""
+    paper = PAPER_TABLES.get(system, {})
+    nmpc = paper.get("NMPC")
+    head = (
+        "| method | comp. time / traj (s) | cost (successful) | success | collisions "
+        "(steps / traj) | input viol. | min clearance | time ÷ NMPC | cost ÷ NMPC (both "
+        "complete, n) | paper time ÷ NMPC | paper cost ÷ NMPC |"
+    )
+    lines = [head, "|" + "---|" * 11]
+    for r in rows:
+        pname = paper_names.get(r["method"])
+        pt = pc = "—"
+        if nmpc and pname in paper:
+            pt = f"{paper[pname][0] / nmpc[0]:.3f}"
+            pc = f"{paper[pname][1] / nmpc[1]:.3f}"
+        lines.append(
+            f"| {r['method']} | {r['time_mean_s']:.4f} ± {r['time_std_s']:.4f} | "
+            f"{_fmt(r['cost_mean_successful'], '.2f')} | {r['success']}/{r['starts']} | "
+            f"{r['collision_steps']} / {r['collision_trajectories']} | "
+            f"{r['input_violation_steps']} | {r['min_clearance']:.4f} | "
+            f"{_fmt(r.get('time_ratio', math.nan))} | "
+            f"{_fmt(r.get('cost_ratio_both', math.nan))} ({r.get('both_complete', '—')}) | "
+            f"{pt} | {pc} |"
+        )
+    if reference:
+        lines.append("")
+        lines.append(
+            f"Ratios are to `{reference}` measured in the same run; costs in the ratio "
+            "column use only the starts that both methods complete."
+        )
+    return "\n".join(lines)
+
+
+def to_csv(rows: Sequence[dict[str, Any]]) -> str:
+    """All summary columns as CSV."""
+    buf = io.StringIO()
+    keys = sorted({k for r in rows for k in r}, key=lambda k: (k != "method", k))
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    for r in rows:
+        w.writerow(r)
+    return buf.getvalue()
+
+
+def write_figures(
+    system: Any,
+    records: dict[str, list[dict[str, Any]]],
+    rows: Sequence[dict[str, Any]],
+    out_dir: Path,
+    start: int = 0,
+) -> list[Path]:
+    """All methods' trajectories from one start on the layout, and time vs cost."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plotting import save_figure
+
+    paths = []
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    for c, r in zip(system.obstacles.centers, system.obstacles.radii):
+        ax.add_patch(plt.Circle(c[:2], r, color="tab:red", alpha=0.3, lw=0))
+    for method, recs in records.items():
+        pos = np.asarray(recs[start]["positions"])
+        ax.plot(pos[:, 0], pos[:, 1], lw=1.3, label=method)
+    pos0 = np.asarray(next(iter(records.values()))[start]["positions"])[0]
+    ax.plot(pos0[0], pos0[1], "ko", ms=4)
+    ax.plot(*np.asarray(system.goal)[:2], "*", ms=14, color="tab:green")
+    ax.set_aspect("equal")
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(f"{system.name}: every method from start {start} (X–Y projection)")
+    paths.append(save_figure(fig, out_dir / "trajectories.png"))
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for r in rows:
+        ax.scatter(r["time_mean_s"], r["cost_mean_successful"], s=30)
+        ax.annotate(r["method"], (r["time_mean_s"], r["cost_mean_successful"]), fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("controller time per trajectory (s, log)")
+    ax.set_ylabel("mean cost (successful starts)")
+    ax.grid(alpha=0.3)
+    paths.append(save_figure(fig, out_dir / "time_vs_cost.png"))
+    plt.close(fig)
+    return paths
+
+
+def write_report(
+    system: Any,
+    records: dict[str, list[dict[str, Any]]],
+    out_dir: Path,
+    reference: str | None,
+    paper_names: dict[str, str],
+    notes: Sequence[str],
+    command: str,
+) -> dict[str, Any]:
+    """report.md, summary.csv, summary.json and the figures in ``out_dir``."""
+    rows = summarize(records, reference)
+    md = [
+        f"# Benchmark: {system.name}",
+        "",
+        f"Command: `{command}`",
+        "",
+        to_markdown(rows, system.name, reference, paper_names),
+        "",
+    ]
+    md += [f"- {n}" for n in notes]
+    figs = write_figures(system, records, rows, out_dir)
+    md += ["", *[f"![{p.stem}]({p.name})" for p in figs]]
+    _atomic_write(out_dir / "report.md", "\n".join(md) + "\n")
+    _atomic_write(out_dir / "summary.csv", to_csv(rows))
+    _atomic_write(out_dir / "summary.json", json.dumps(rows, indent=2))
+    return {"rows": rows, "markdown": "\n".join(md)}

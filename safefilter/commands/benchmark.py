@@ -1,0 +1,232 @@
+"""``safefilter benchmark SYSTEM``: the paper's Tables 1–2, reproduced and extended.
+
+Every method runs from the same seeded starts on the same obstacle layout;
+the starts come from a random stream disjoint from every training draw
+(``numpy.random.default_rng([seed, 0xBE7C])``). Per-start records are saved,
+so an interrupted run resumes. Methods (``--methods``, default all available):
+
+- ``oracle`` / ``oracle+sup``: ICBF filter, true model, analytic barrier,
+  the system's go-to-goal nominal (QP, OSQP direct); ``+sup`` adds the
+  deadlock supervisor (``safefilter.supervisor``);
+- ``learned-cf``, ``learned-qp``, ``learned-qp-daqp``, ``learned-paper`` (and
+  ``+sup`` each): the learned filter from ``--run`` (closed form; QP with
+  OSQP direct; QP with the fastest other back-end; the paper's literal
+  input update);
+- ``nmpc``: CasADi NMPC with obstacle and input-set constraints (baseline);
+- ``orca-mapf``, ``cadrl``: the baselines of ``safefilter.baselines``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..benchmark import run_method, write_report
+from ..filter import ICBFFilter
+from ..integral_law import TrackingLaw
+from ..supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from ..systems.registry import make_system
+
+__all__ = ["main", "ALL_METHODS", "build"]
+
+FILTER_VARIANTS = ("learned-cf", "learned-qp", "learned-qp-daqp", "learned-paper")
+ALL_METHODS = (
+    "oracle",
+    "oracle+sup",
+    *FILTER_VARIANTS,
+    *(f"{m}+sup" for m in FILTER_VARIANTS),
+    "nmpc",
+    "orca-mapf",
+    "cadrl",
+)
+PAPER_NAMES = {"nmpc": "NMPC", "orca-mapf": "ORCA-MAPF", "cadrl": "CADRL", "learned-cf": "Ours"}
+ORACLE_SETTINGS = {"vehicle": dict(alpha=5.0, gamma=5.0)}
+"""DESIGN §4's prototype: α = 5 and γ₀ = 5 (γ₀ ≥ α, else the state creeps inside)."""
+
+
+def _position_index(system: Any) -> np.ndarray:
+    return np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)
+
+
+@functools.lru_cache(maxsize=4)
+def _load(run_dir: str) -> Any:
+    import torch
+
+    from learning.checkpoints import load_run
+
+    torch.set_num_threads(1)
+    return load_run(run_dir)
+
+
+def _supervise(system: Any, filt: ICBFFilter, policy: GoalSwitchingPolicy, dt: float) -> Any:
+    return DeadlockSupervisor(system, filt, policy, dt=dt)
+
+
+def build(
+    method: str,
+    *,
+    system_name: str,
+    obstacles: int | None,
+    seed: int,
+    run_dir: str | None,
+    dt: float,
+) -> tuple[Any, Any]:
+    """``(system, controller)`` for ``method`` (module-level, so it pickles for workers)."""
+    system = make_system(system_name, obstacles=obstacles, seed=seed)
+    base, sup = method.removesuffix("+sup"), method.endswith("+sup")
+    if base == "oracle":
+        cfg = ORACLE_SETTINGS.get(system_name, dict(gamma=5.0))
+        barrier = (
+            system.analytic_barrier(alpha=cfg["alpha"])
+            if "alpha" in cfg
+            else system.analytic_barrier()
+        )
+        policy = GoalSwitchingPolicy(system.nominal()) if sup else system.nominal()
+        if sup and not hasattr(system.nominal(), "goal"):
+            policy = GoalSwitchingPolicy(
+                system.nominal(), goal=system.goal, position_index=_position_index(system)
+            )
+        filt = ICBFFilter(
+            system.dynamics,
+            barrier,
+            TrackingLaw(policy, system.dynamics),
+            dt=dt,
+            gamma=cfg["gamma"],
+        )
+        return system, (_supervise(system, filt, policy, dt) if sup else filt.step)
+    if base in FILTER_VARIANTS:
+        if run_dir is None:
+            raise SystemExit(f"method {method!r} needs --run RUN_DIR (a trained run folder)")
+        from ..torch_models import TorchBarrier, TorchDynamics, TorchPolicy
+
+        run = _load(run_dir)
+        system = run.system
+        dyn = TorchDynamics(run.dynamics)
+        pol: Any = TorchPolicy(run.policy)
+        if sup:
+            pol = GoalSwitchingPolicy(pol, goal=system.goal, position_index=_position_index(system))
+        opts: dict[str, Any] = dict(dt=run.dt, gamma=run.gamma)
+        if base == "learned-cf":
+            opts["mode"] = "closed_form"
+        elif base == "learned-qp":
+            opts.update(mode="qp", solver="osqp_direct")
+        elif base == "learned-qp-daqp":
+            opts.update(mode="qp", solver="daqp")
+        else:
+            opts.update(mode="closed_form", input_update="paper")
+        filt = ICBFFilter(dyn, TorchBarrier(run.barrier), TrackingLaw(pol, dyn, run.gain), **opts)
+        return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
+    if base == "nmpc":
+        from ..nmpc import NMPC
+
+        return system, NMPC(system, dt=dt, horizon=20, constraints="baseline")
+    if base in ("orca-mapf", "cadrl"):
+        from ..baselines import make_baseline
+
+        return system, make_baseline(base.replace("-", "_"), system)
+    raise SystemExit(f"unknown method {method!r}; choose from {', '.join(ALL_METHODS)}")
+
+
+def _available(methods: list[str], run_dir: str | None) -> tuple[list[str], list[str]]:
+    from ..baselines import available_baselines
+
+    have = set(available_baselines())
+    keep, skipped = [], []
+    for m in methods:
+        base = m.removesuffix("+sup")
+        if base in FILTER_VARIANTS and (run_dir is None or not Path(run_dir, "models").exists()):
+            skipped.append(f"{m}: no trained run at {run_dir} (run `safefilter train` first)")
+        elif base in ("orca-mapf", "cadrl") and base.replace("-", "_") not in have:
+            skipped.append(f"{m}: its package is missing (pip install 'safefilter[baselines]')")
+        else:
+            keep.append(m)
+    return keep, skipped
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; see ``safefilter benchmark --help``."""
+    ap = argparse.ArgumentParser(
+        prog="safefilter benchmark",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("system", choices=["vehicle", "quadrotor", "quadrotor_pendulum"])
+    ap.add_argument(
+        "--preset",
+        default="paper",
+        choices=["small", "paper"],
+        help="which trained run to use for the learned rows (runs/SYSTEM-PRESET)",
+    )
+    ap.add_argument("--run", default=None, help="trained run folder (default runs/SYSTEM-PRESET)")
+    ap.add_argument("--methods", nargs="+", default=list(ALL_METHODS))
+    ap.add_argument("--starts", type=int, default=100)
+    ap.add_argument(
+        "--obstacles",
+        type=int,
+        default=None,
+        help="M random obstacles (default: the system's DESIGN layout)",
+    )
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--horizon", type=float, default=10.0, help="T (s)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    run_dir = args.run or f"runs/{args.system.replace('_', '-')}-{args.preset}"
+    out = args.out or Path("out/benchmark") / f"{args.system}-{args.preset}-seed{args.seed}"
+    dt = 0.1
+    system = make_system(args.system, obstacles=args.obstacles, seed=args.seed)
+    starts = system.sample_initial_states(args.starts, np.random.default_rng([args.seed, 0xBE7C]))
+    methods, skipped = _available(args.methods, run_dir)
+    for s in skipped:
+        print(f"skipped {s}", file=sys.stderr)
+    builder = functools.partial(
+        build,
+        system_name=args.system,
+        obstacles=args.obstacles,
+        seed=args.seed,
+        run_dir=run_dir,
+        dt=dt,
+    )
+    records = {}
+    t0 = time.perf_counter()
+    for method in methods:
+        records[method] = run_method(
+            builder, method, starts, out, horizon=args.horizon, dt=dt, workers=args.workers
+        )
+        print(f"{method}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+    if "learned-cf" in records:
+        system = build(
+            "learned-cf",
+            system_name=args.system,
+            obstacles=args.obstacles,
+            seed=args.seed,
+            run_dir=run_dir,
+            dt=dt,
+        )[0]
+    notes = [
+        f"{args.starts} starts from `default_rng([{args.seed}, 0xBE7C])`, disjoint from training "
+        f"draws; T = {args.horizon} s, Δt = {dt} s, success = position within 0.05 m.",
+        "Computation time: controller calls only, summed per trajectory, warm-up call excluded; "
+        "plant integration is reported apart (summary.csv).",
+        "ORCA-MAPF and CADRL plan for a holonomic disc; their velocity commands are tracked on "
+        "the system's own model (safefilter.baselines.tracking), so costs are comparable.",
+        *[f"not run: {s}" for s in skipped],
+    ]
+    if args.system != "vehicle":
+        notes.append("CADRL in 3-D is planar CADRL plus an altitude loop.")
+    command = "safefilter benchmark " + " ".join(
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[2:])
+    )
+    rep = write_report(
+        system, records, out, "nmpc" if "nmpc" in records else None, PAPER_NAMES, notes, command
+    )
+    print(rep["markdown"])
+    print(f"\nwrote {out / 'report.md'}, {out / 'summary.csv'} and figures")
+    return 0
