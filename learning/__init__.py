@@ -1,5 +1,51 @@
-"""Learning: data generation, the NMPC expert data, the three networks and their training."""
+"""Learning: data generation, the three networks, their training and the learned filter.
+
+DESIGN §3: F_θ (neural ODE, one-step RK4 loss), π_θ (imitation of the NMPC
+expert) and h_θ (neural ICBF with the corrected ICBF loss), with φ from π_θ
+and F_θ, plugged into ``safefilter.ICBFFilter``. Importing this package
+imports torch.
+"""
 
 from __future__ import annotations
 
-__all__: list[str] = []
+from .checkpoints import LearnedRun, load_network, load_run, save_network
+from .data import generate_data, load_dataset, make_system
+from .learned_filter import filter_from_modules, filter_from_run
+from .losses import barrier_loss, one_step_loss, rk4_torch
+from .networks import BarrierNet, DynamicsNet, PolicyNet
+from .phi import LearnedPhi, policy_derivative
+from .pipeline import run_pipeline
+from .presets import PRESETS, DataSettings, EvalSettings, Preset, TrainSettings, get_preset
+from .training import sign_accuracy, train_all, train_barrier, train_dynamics, train_policy
+
+__all__ = [
+    "BarrierNet",
+    "DataSettings",
+    "DynamicsNet",
+    "EvalSettings",
+    "LearnedPhi",
+    "LearnedRun",
+    "PRESETS",
+    "PolicyNet",
+    "Preset",
+    "TrainSettings",
+    "barrier_loss",
+    "filter_from_modules",
+    "filter_from_run",
+    "generate_data",
+    "get_preset",
+    "load_dataset",
+    "load_network",
+    "load_run",
+    "make_system",
+    "one_step_loss",
+    "policy_derivative",
+    "rk4_torch",
+    "run_pipeline",
+    "save_network",
+    "sign_accuracy",
+    "train_all",
+    "train_barrier",
+    "train_dynamics",
+    "train_policy",
+]

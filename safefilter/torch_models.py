@@ -60,7 +60,11 @@ def icbf_pq_torch(
     x = x.detach().requires_grad_(True)
     u = u.detach().requires_grad_(True)
     h = _scalar_output(h_fn(x, u), x.shape[0])
-    dh_dx, dh_du = torch.autograd.grad(h.sum(), (x, u), create_graph=create_graph)
+    # allow_unused + materialize_grads: a barrier that ignores u (p ≡ 0) or x gets a
+    # zero gradient, not an error; the verifier must report exactly that case.
+    dh_dx, dh_du = torch.autograd.grad(
+        h.sum(), (x, u), create_graph=create_graph, allow_unused=True, materialize_grads=True
+    )
     if not create_graph:
         x, u = x.detach(), u.detach()
     f = F_fn(x, u)
@@ -83,7 +87,7 @@ class TorchBarrier:
         xt = torch.as_tensor(np.asarray(x)[None, :], dtype=self.dtype).requires_grad_(True)
         ut = torch.as_tensor(np.asarray(u)[None, :], dtype=self.dtype).requires_grad_(True)
         h = _scalar_output(self.module(xt, ut), 1)
-        gx, gu = torch.autograd.grad(h.sum(), (xt, ut))
+        gx, gu = torch.autograd.grad(h.sum(), (xt, ut), allow_unused=True, materialize_grads=True)
         return BarrierRows(h.detach().double().numpy(), gx.double().numpy(), gu.double().numpy())
 
     def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

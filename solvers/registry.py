@@ -104,6 +104,18 @@ def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> IC
     QP solved, so the returned slack is nonzero only when it has to be.
     """
     backend = get_backend(DEFAULT_SOLVER if solver is None else solver)
+    if problem.bounds_empty:
+        # Rate and next-input bounds leave no v: nothing to solve (and OSQP would
+        # reject l > u, keep its old data and print an error).
+        from ._finalize import finalize
+
+        return finalize(
+            problem,
+            None,
+            backend.name,
+            0.0,
+            message="rate and input bounds leave no feasible v; fallback used",
+        )
     if problem.n_soft == 0 or problem.slack_mode == "penalty":
         return backend.solve(problem, **options)
     first = backend.solve(problem.hardened, **options)

@@ -1,0 +1,559 @@
+"""Data generation: D_F (random inputs), D_c (expert NMPC) and D_h (labelled samples).
+
+DESIGN §3. Every data set is generated in shards, each from its own seed
+``SeedSequence([seed, stream, shard])``, so the result is the same for a seed
+whatever the number of worker processes. Shards are ``.npz`` files written
+atomically (temp file + ``os.replace``) under ``DATA_DIR/shards/NAME/``; a rerun
+skips the shards already on disk and the merged file when its metadata match.
+
+- **D_F** ``states`` (N, K+1, n), ``inputs`` (N, K, m): the true system
+  integrated with RK4 (zero-order hold, Δt) under inputs uniform in
+  [−b, b]^m, drawn afresh every step; starts uniform in ``system.state_box()``.
+- **D_c** ``states`` (N, n), ``inputs`` (N, m), ``trajectory`` (N,), ``step`` (N,):
+  closed-loop (x, u) pairs of the expert (NMPC with ``constraints="expert"``:
+  goal cost only, no obstacles and no input set — they are the ICBF's job).
+- **D_h** ``states`` (N, n), ``inputs`` (N, m), ``safe`` bool (N,), ``kind`` (N,)
+  (0 uniform, 1 near an obstacle surface, 2 near the boundary of U): samples of a
+  padded box around X × U; safe iff the position is outside every obstacle
+  **and** u ∈ U (each with an optional margin, see ``DataSettings``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safefilter.integrators import rk4_step
+from safefilter.systems.obstacles import Obstacles
+from solvers.exceptions import ProblemError
+
+from .presets import DataSettings, Preset, get_preset
+
+__all__ = [
+    "DATASETS",
+    "DataWarning",
+    "make_system",
+    "system_spec",
+    "system_from_spec",
+    "angle_indices",
+    "position_indices",
+    "nominal_policy",
+    "rng_for",
+    "random_input_trajectories",
+    "expert_trajectories",
+    "labelled_samples",
+    "label_safe",
+    "generate_data",
+    "load_dataset",
+    "atomic_savez",
+    "atomic_write_json",
+    "package_version",
+]
+
+DATASETS = ("D_F", "D_c", "D_h", "D_h_test")
+"""The data sets of a run folder's ``data/``."""
+
+STREAMS = {"D_F": 1, "D_c": 2, "D_h": 3, "D_h_test": 4, "D_F_test": 5, "eval": 6, "train": 7}
+"""Seed streams: each purpose draws from its own ``SeedSequence([seed, stream, ...])``."""
+
+_ANGLES = {"vehicle": (2,), "quadrotor": (6, 7, 8), "quadrotor_pendulum": (6, 7, 8)}
+
+
+class DataWarning(UserWarning):
+    """Something in data generation went wrong but the data set is still usable."""
+
+
+def package_version() -> str:
+    """safefilter's version string."""
+    from safefilter import __version__
+
+    return __version__
+
+
+def rng_for(seed: int, stream: str, *index: int) -> np.random.Generator:
+    """The generator of one purpose (``STREAMS``) and shard: independent streams per seed."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), STREAMS[stream], *index]))
+
+
+# ----------------------------------------------------------------------------- systems
+def make_system(name: str, obstacles: Obstacles | None = None, seed: int = 0) -> Any:
+    """A system by name, via ``safefilter.systems.registry`` when present.
+
+    Without the registry, ``"vehicle"`` and ``"double_integrator"`` are built here.
+    ``obstacles`` replaces the system's default layout.
+    """
+    registry_make: Any
+    try:
+        from safefilter.systems.registry import make_system as registry_make
+    except ImportError:
+        registry_make = None
+    if registry_make is not None:
+        system = registry_make(name, seed=seed)
+    elif name == "vehicle":
+        from safefilter.systems.vehicle import Vehicle
+
+        system = Vehicle()
+    elif name == "double_integrator":
+        from safefilter.systems.double_integrator import DoubleIntegrator
+
+        system = DoubleIntegrator()
+    else:
+        raise ProblemError(f"unknown system {name!r} (safefilter.systems.registry is missing)")
+    if obstacles is not None:
+        system = replace(system, obstacles=obstacles)
+    return system
+
+
+def system_spec(system: Any) -> dict[str, Any]:
+    """JSON description of a system: name and obstacle layout."""
+    return {
+        "name": str(system.name),
+        "state_dim": int(system.state_dim),
+        "input_dim": int(system.input_dim),
+        "obstacles": {
+            "centers": np.asarray(system.obstacles.centers).tolist(),
+            "radii": np.asarray(system.obstacles.radii).tolist(),
+        },
+    }
+
+
+def system_from_spec(spec: dict[str, Any], seed: int = 0) -> Any:
+    """Rebuild the system of ``system_spec`` (same name, same obstacles)."""
+    try:
+        obs = Obstacles(spec["obstacles"]["centers"], spec["obstacles"]["radii"])
+        system = make_system(spec["name"], obstacles=obs, seed=seed)
+    except (KeyError, TypeError) as err:
+        raise ProblemError(f"not a valid system spec: {err}") from err
+    if system.state_dim != spec.get("state_dim", system.state_dim):
+        raise ProblemError(
+            f"system {spec['name']!r} has state_dim {system.state_dim}, the spec says "
+            f"{spec['state_dim']}"
+        )
+    return system
+
+
+def angle_indices(system: Any) -> tuple[int, ...]:
+    """State coordinates that are angles (the networks see them as cos and sin)."""
+    explicit = getattr(system, "angle_indices", None)
+    if explicit is not None:
+        return tuple(int(i) for i in explicit)
+    return _ANGLES.get(str(system.name), ())
+
+
+def position_indices(system: Any) -> tuple[int, ...]:
+    """The state coordinates that ``system.position`` reads (found by probing)."""
+    eye = np.eye(system.state_dim)
+    pos = np.asarray(system.position(eye))  # (n, d)
+    idx = tuple(int(np.argmax(np.abs(pos[:, j]))) for j in range(pos.shape[1]))
+    return idx
+
+
+def nominal_policy(system: Any) -> Any:
+    """The system's hand-written go-to-goal law (``system.nominal()``, or the vehicle's)."""
+    make = getattr(system, "nominal", None)
+    if callable(make):
+        return make()
+    if system.name == "vehicle":
+        from safefilter.systems.vehicle import VehicleGoToGoal
+
+        return VehicleGoToGoal(goal=np.asarray(system.goal, dtype=float))
+    raise ProblemError(f"system {system.name!r} has no nominal policy; use expert='nmpc'")
+
+
+def label_safe(system: Any, x: np.ndarray, u: np.ndarray, settings: DataSettings) -> np.ndarray:
+    """Labels (N,) bool: position clearance > state_margin and ‖u − c_U‖ ≤ r_U − input_margin."""
+    clear = np.asarray(system.obstacles.clearance(system.position(x))) > settings.state_margin
+    ball = system.input_set
+    inside = np.linalg.norm(u - ball.center, axis=-1) <= ball.radius - settings.input_margin
+    return clear & inside
+
+
+# ----------------------------------------------------------------------------- shards
+def random_input_trajectories(
+    system: Any, count: int, settings: DataSettings, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """``count`` random-input trajectories: states (count, K+1, n), inputs (count, K, m).
+
+    A trajectory that leaves the reals (a model singularity) is cut where it
+    does and padded with its last finite state and zero inputs; ``valid``
+    (count, K) marks the steps that are real transitions.
+    """
+    steps = int(round(settings.random_horizon / settings.dt))
+    n, m = system.state_dim, system.input_dim
+    b = settings.random_input_bound
+    x = system.state_box().sample(count, rng)
+    inputs = rng.uniform(-b, b, size=(count, steps, m))
+    states = np.empty((count, steps + 1, n))
+    valid = np.ones((count, steps), dtype=bool)
+    states[:, 0] = x
+    alive = np.ones(count, dtype=bool)
+    with np.errstate(all="ignore"):
+        for k in range(steps):
+            nxt = rk4_step(system.dynamics, x, inputs[:, k], settings.dt)
+            ok = alive & np.all(np.isfinite(nxt), axis=-1) & (np.abs(nxt).max(axis=-1) < 1e6)
+            valid[:, k] = ok
+            alive = ok
+            x = np.where(ok[:, None], nxt, x)
+            states[:, k + 1] = x
+    inputs = np.where(valid[..., None], inputs, 0.0)
+    return {"states": states, "inputs": inputs, "valid": valid}
+
+
+def _expert_controller(system: Any, settings: DataSettings) -> Callable[[np.ndarray], np.ndarray]:
+    if settings.expert == "nominal":
+        nominal = nominal_policy(system)
+        return lambda x: np.asarray(nominal(x), dtype=float)
+    try:
+        from safefilter.nmpc import NMPC
+    except ImportError as err:
+        raise ProblemError(
+            "expert='nmpc' needs safefilter.nmpc (CasADi); install the 'learning' extra, "
+            "or use a preset with expert='nominal'"
+        ) from err
+    ctrl = NMPC(
+        system,
+        dt=settings.dt,
+        horizon=settings.nmpc_horizon,
+        constraints="expert",
+        solver=settings.nmpc_solver,
+        terminal_weight=10.0,
+    )
+    state = {"u": np.zeros(system.input_dim)}
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        u, _info = ctrl(x, state["u"])
+        state["u"] = np.asarray(u, dtype=float)
+        return state["u"]
+
+    policy.reset = ctrl.reset  # type: ignore[attr-defined]
+    return policy
+
+
+def expert_trajectories(
+    system: Any, count: int, settings: DataSettings, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """``count`` expert closed-loop trajectories as (x, u) pairs, from seeded starts."""
+    policy = _expert_controller(system, settings)
+    steps = int(round(settings.expert_horizon / settings.dt))
+    starts = system.sample_initial_states(count, rng)
+    goal = np.asarray(system.goal, dtype=float)
+    xs, us, traj, step, reached = [], [], [], [], []
+    for j, x0 in enumerate(starts):
+        reset = getattr(policy, "reset", None)
+        if reset is not None:
+            reset()
+        x = np.asarray(x0, dtype=float)
+        goal_step = None
+        for k in range(steps):
+            u = policy(x)
+            if not (np.all(np.isfinite(u)) and np.all(np.isfinite(x))):
+                break
+            xs.append(x.copy())
+            us.append(u.copy())
+            traj.append(j)
+            step.append(k)
+            x = rk4_step(system.dynamics, x, u, settings.dt)
+            if goal_step is None and np.linalg.norm(system.position(x) - goal) <= 0.05:
+                goal_step = k
+            if (
+                settings.expert_stop_at_goal
+                and goal_step is not None
+                and k - goal_step >= settings.expert_extra_steps
+            ):
+                break
+        reached.append(goal_step is not None)
+    n, m = system.state_dim, system.input_dim
+    return {
+        "states": np.asarray(xs, dtype=float).reshape(-1, n),
+        "inputs": np.asarray(us, dtype=float).reshape(-1, m),
+        "trajectory": np.asarray(traj, dtype=np.int64),
+        "step": np.asarray(step, dtype=np.int64),
+        "starts": starts,
+        "reached": np.asarray(reached, dtype=bool),
+    }
+
+
+def labelled_samples(
+    system: Any, count: int, settings: DataSettings, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """``count`` labelled (x, u) samples over the padded box around X × U.
+
+    A share ``near_obstacle_fraction`` has the position at ``r_i + N(0, w²)`` from a
+    random obstacle's center, a share ``near_input_fraction`` has ``‖u‖ = r_U + N(0, w²)``;
+    the rest (and every coordinate not set so) is uniform in the padded box.
+    """
+    box = system.state_box().padded(settings.state_pad)
+    ubox = system.input_set.bounding_box().padded(settings.input_pad)
+    x = box.sample(count, rng)
+    u = ubox.sample(count, rng)
+    draw = rng.uniform(size=count)
+    kind = np.zeros(count, dtype=np.int8)
+    kind[draw < settings.near_obstacle_fraction] = 1
+    kind[
+        (draw >= settings.near_obstacle_fraction)
+        & (draw < settings.near_obstacle_fraction + settings.near_input_fraction)
+    ] = 2
+    w = settings.near_width
+    obs = system.obstacles
+    near_obs = np.flatnonzero(kind == 1)
+    if obs.count and near_obs.size:
+        which = rng.integers(obs.count, size=near_obs.size)
+        direction = rng.standard_normal((near_obs.size, obs.dim))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        radius = obs.radii[which] + w * rng.standard_normal(near_obs.size)
+        pos = obs.centers[which] + np.abs(radius)[:, None] * direction
+        x[np.ix_(near_obs, np.asarray(position_indices(system)))] = pos
+    near_u = np.flatnonzero(kind == 2)
+    if near_u.size:
+        ball = system.input_set
+        direction = rng.standard_normal((near_u.size, ball.dim))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        radius = np.abs(ball.radius + w * rng.standard_normal(near_u.size))
+        u[near_u] = ball.center + radius[:, None] * direction
+    return {"states": x, "inputs": u, "safe": label_safe(system, x, u, settings), "kind": kind}
+
+
+# ----------------------------------------------------------------------------- files
+def atomic_savez(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez_compressed`` to a temp file next to ``path``, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    """JSON to a temp file next to ``path``, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def load_dataset(path: Path | str) -> dict[str, np.ndarray]:
+    """The arrays of a data set ``.npz``; a missing or corrupt file raises ProblemError."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_suffix(".npz")
+    if not path.exists():
+        raise ProblemError(f"data set {path} not found; run `safefilter datagen` first")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return {k: npz[k] for k in npz.files}
+    except Exception as err:  # zipfile.BadZipFile, ValueError, OSError, EOFError
+        raise ProblemError(f"data set {path} is corrupt ({err}); delete it and rerun") from err
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class _Shard:
+    dataset: str
+    index: int
+    count: int
+    path: str
+    spec: dict[str, Any]
+    settings: dict[str, Any]
+    seed: int
+
+
+def _make_shard(shard: _Shard) -> str:
+    """Generate and atomically write one shard (runs in a worker process)."""
+    system = system_from_spec(shard.spec, seed=shard.seed)
+    settings = DataSettings(**shard.settings)
+    rng = rng_for(shard.seed, shard.dataset, shard.index)
+    if shard.dataset == "D_F":
+        arrays = random_input_trajectories(system, shard.count, settings, rng)
+    elif shard.dataset == "D_c":
+        arrays = expert_trajectories(system, shard.count, settings, rng)
+    else:
+        if shard.dataset == "D_h_test" and settings.test_uniform:
+            settings = replace(settings, near_obstacle_fraction=0.0, near_input_fraction=0.0)
+        arrays = labelled_samples(system, shard.count, settings, rng)
+    atomic_savez(Path(shard.path), **arrays)
+    return shard.path
+
+
+def _sizes(settings: DataSettings) -> dict[str, tuple[int, int]]:
+    """(total, per shard) per data set."""
+    s = settings.shard_size
+    return {
+        "D_F": (settings.n_random, s),
+        "D_c": (settings.n_expert, max(1, s // 4) if settings.expert == "nmpc" else s),
+        "D_h": (settings.n_labelled, 10 * s),
+        "D_h_test": (settings.n_labelled_test, 10 * s),
+    }
+
+
+def _merge(dataset: str, paths: list[Path]) -> dict[str, np.ndarray]:
+    parts = [load_dataset(p) for p in paths]
+    out: dict[str, np.ndarray] = {}
+    if dataset == "D_c":
+        offset = 0
+        trajs = []
+        for part in parts:
+            trajs.append(part["trajectory"] + offset)
+            offset += len(part["starts"])
+        out["trajectory"] = np.concatenate(trajs)
+        for key in ("states", "inputs", "step", "starts", "reached"):
+            out[key] = np.concatenate([p[key] for p in parts])
+        return out
+    for key in parts[0]:
+        out[key] = np.concatenate([p[key] for p in parts])
+    return out
+
+
+def generate_data(
+    run_dir: Path | str,
+    system: Any,
+    preset: Preset | str = "small",
+    seed: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+    datasets: tuple[str, ...] = DATASETS,
+) -> dict[str, Path]:
+    """Generate D_F, D_c, D_h, D_h_test into ``run_dir/data`` (resumable, deterministic).
+
+    Parameters
+    ----------
+    run_dir : path of the run folder
+    system : a PositionGoalSystem (its name and obstacles are recorded)
+    preset : Preset or name
+    seed : int
+    workers : int
+        Local worker processes (at most 2 here); 1 runs in this process.
+    progress : bool
+        Show a tqdm bar per data set.
+
+    Returns
+    -------
+    dict of data set name -> path of its ``.npz``.
+    """
+    preset = get_preset(preset)
+    settings = preset.data
+    if workers < 1:
+        raise ProblemError(f"workers must be >= 1, got {workers}")
+    data_dir = Path(run_dir) / "data"
+    spec = system_spec(system)
+    out: dict[str, Path] = {}
+    for dataset in datasets:
+        if dataset not in DATASETS:
+            raise ProblemError(f"unknown data set {dataset!r}; expected one of {DATASETS}")
+        total, per = _sizes(settings)[dataset]
+        meta = {
+            "dataset": dataset,
+            "system": spec,
+            "seed": int(seed),
+            "size": int(total),
+            "shard_size": int(per),
+            "settings": settings.__dict__,
+            "version": package_version(),
+        }
+        final = data_dir / f"{dataset}.npz"
+        meta_path = final.with_suffix(".json")
+        old = _read_json(meta_path)
+        if final.exists() and old is not None and _same(old, meta):
+            out[dataset] = final
+            continue
+        shard_dir = data_dir / "shards" / dataset
+        shard_dir.mkdir(parents=True, exist_ok=True)
+        shard_meta = shard_dir / "meta.json"
+        old_shards = _read_json(shard_meta)
+        if old_shards is not None and not _same(old_shards, meta):
+            for stale in shard_dir.glob("shard_*.npz"):
+                stale.unlink()
+        atomic_write_json(shard_meta, meta)
+        shards = [
+            _Shard(
+                dataset,
+                i,
+                min(per, total - i * per),
+                str(shard_dir / f"shard_{i:05d}.npz"),
+                spec,
+                settings.__dict__,
+                int(seed),
+            )
+            for i in range(math.ceil(total / per))
+        ]
+        todo = [s for s in shards if not _shard_ok(Path(s.path))]
+        start = time.perf_counter()
+        _run_shards(todo, len(shards), workers, progress, dataset)
+        arrays = _merge(dataset, [Path(s.path) for s in shards])
+        if dataset == "D_c" and not bool(np.all(arrays["reached"])):
+            warnings.warn(
+                f"D_c: the expert reached the goal on {int(arrays['reached'].sum())} of "
+                f"{arrays['reached'].size} trajectories",
+                DataWarning,
+                stacklevel=2,
+            )
+        atomic_savez(final, **arrays)
+        meta["generation_seconds"] = time.perf_counter() - start
+        meta["arrays"] = {k: list(v.shape) for k, v in arrays.items()}
+        atomic_write_json(meta_path, meta)
+        out[dataset] = final
+    return out
+
+
+def _same(old: dict[str, Any], new: dict[str, Any]) -> bool:
+    keys = ("dataset", "system", "seed", "size", "shard_size", "settings")
+    return all(
+        json.dumps(old.get(k), sort_keys=True) == json.dumps(new.get(k), sort_keys=True)
+        for k in keys
+    )
+
+
+def _shard_ok(path: Path) -> bool:
+    if not path.exists():
+        return False
+    try:
+        load_dataset(path)
+    except ProblemError:
+        return False
+    return True
+
+
+def _run_shards(todo: list[_Shard], total: int, workers: int, progress: bool, name: str) -> None:
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=total,
+        initial=total - len(todo),
+        desc=f"datagen {name}",
+        unit="shard",
+        disable=not progress,
+        leave=False,
+    )
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for shard in todo:
+                _make_shard(shard)
+                bar.update(1)
+            return
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # the parent may hold torch threads: never fork
+        with ProcessPoolExecutor(max_workers=min(workers, 2, len(todo)), mp_context=ctx) as pool:
+            futures = [pool.submit(_make_shard, s) for s in todo]
+            for fut in as_completed(futures):
+                fut.result()
+                bar.update(1)
+    finally:
+        bar.close()

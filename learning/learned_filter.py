@@ -1,0 +1,122 @@
+"""The learned safety filter: h_θ, F_θ, π_θ (and φ) plugged into ``ICBFFilter``.
+
+``filter_from_modules`` takes any torch modules — ours or a user's own —
+with the shapes ``F(x (N,n), u (N,m)) -> (N,n)``, ``π(x (N,n)) -> (N,m)``,
+``h(x (N,n), u (N,m)) -> (N,)`` (or (N, 1)), h ≥ 0 safe, and builds::
+
+    ICBFFilter(TorchDynamics(F), TorchBarrier(h), TrackingLaw(TorchPolicy(π), TorchDynamics(F), K))
+
+so that each step solves ``min ‖v‖² s.t. pᵀv ≥ q`` with ``p = ∂h/∂u`` and
+``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))`` by autograd, in closed form or with any
+QP back-end. ``filter_from_run`` does the same for a ``LearnedRun``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from safefilter.filter import ICBFFilter
+from safefilter.integral_law import TrackingLaw
+from safefilter.torch_models import TorchBarrier, TorchDynamics, TorchPolicy
+from solvers.exceptions import ProblemError
+
+from .checkpoints import LearnedRun
+
+__all__ = ["filter_from_modules", "filter_from_run", "check_modules"]
+
+
+def check_modules(
+    dynamics: Any,
+    policy: Any,
+    barrier: Any,
+    state_dim: int,
+    input_dim: int,
+    dtype: torch.dtype = torch.float32,
+) -> None:
+    """Evaluate the three modules once on a batch of 2 zeros; wrong shapes or NaN raise."""
+    x = torch.zeros(2, state_dim, dtype=dtype)
+    u = torch.zeros(2, input_dim, dtype=dtype)
+    try:
+        with torch.no_grad():
+            f, pi, h = dynamics(x, u), policy(x), barrier(x, u)
+    except Exception as err:
+        raise ProblemError(
+            f"the modules must accept x (N, {state_dim}) and u (N, {input_dim}) tensors of "
+            f"dtype {dtype}: {type(err).__name__}: {err}"
+        ) from err
+    h = h[:, 0] if h.dim() == 2 and h.shape[1] == 1 else h
+    expected = {
+        "dynamics": (f, (2, state_dim)),
+        "policy": (pi, (2, input_dim)),
+        "barrier": (h, (2,)),
+    }
+    for name, (value, shape) in expected.items():
+        if tuple(value.shape) != shape:
+            raise ProblemError(
+                f"{name} must return shape {('N',) + shape[1:]} for N=2 "
+                f"(here {shape}), got {tuple(value.shape)}"
+            )
+        if not bool(torch.isfinite(value).all()):
+            raise ProblemError(f"{name} returned non-finite values at x = 0, u = 0")
+
+
+def filter_from_modules(
+    dynamics: Any,
+    policy: Any,
+    barrier: Any,
+    *,
+    dt: float,
+    gamma: Any = 1.0,
+    gain: float = 10.0,
+    mode: str = "closed_form",
+    state_dim: int | None = None,
+    input_dim: int | None = None,
+    dtype: torch.dtype = torch.float32,
+    **filter_options: Any,
+) -> ICBFFilter:
+    """An ``ICBFFilter`` on user-supplied torch modules F, π, h.
+
+    Parameters
+    ----------
+    dynamics, policy, barrier : torch modules (or functions of tensors), see the module doc
+    dt : float
+        Control period Δt (s).
+    gamma : float or callable
+        γ₀ of γ(h) = γ₀ h (1/s), or an extended class-K∞ function.
+    gain : float
+        K of the tracking law φ (1/s).
+    mode : {"closed_form", "qp"}
+    state_dim, input_dim : int, optional
+        When both are given, the modules are evaluated once and checked.
+    dtype : torch dtype the modules take
+    **filter_options
+        Passed to ``ICBFFilter`` (solver, input_update, bounds, ...).
+    """
+    if state_dim is not None and input_dim is not None:
+        check_modules(dynamics, policy, barrier, state_dim, input_dim, dtype)
+    for module in (dynamics, policy, barrier):
+        if isinstance(module, torch.nn.Module):
+            module.eval()
+    F = TorchDynamics(dynamics, dtype)
+    law = TrackingLaw(TorchPolicy(policy, dtype), F, float(gain))
+    return ICBFFilter(
+        F, TorchBarrier(barrier, dtype), law, dt=dt, gamma=gamma, mode=mode, **filter_options
+    )
+
+
+def filter_from_run(
+    run: LearnedRun, mode: str = "closed_form", **filter_options: Any
+) -> ICBFFilter:
+    """The learned filter of a ``LearnedRun`` (its dt, γ and K unless overridden)."""
+    options = {"dt": run.dt, "gamma": run.gamma, "gain": run.gain, **filter_options}
+    return filter_from_modules(
+        run.dynamics,
+        run.policy,
+        run.barrier,
+        mode=mode,
+        state_dim=run.system.state_dim,
+        input_dim=run.system.input_dim,
+        **options,
+    )

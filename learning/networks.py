@@ -1,0 +1,267 @@
+"""The three networks of DESIGN §3, each mapping raw tensors to raw outputs.
+
+- ``DynamicsNet`` F_θ(x (N,n), u (N,m)) -> ẋ (N,n): MLP 4×128, tanh;
+- ``PolicyNet`` π_θ(x (N,n)) -> u (N,m): MLP 2×128, ReLU;
+- ``BarrierNet`` h_θ(x (N,n), u (N,m)) -> h (N,): MLP 4×128, ReLU (the paper) or
+  Softplus / tanh (smooth ∂h/∂u); h ≥ 0 means safe.
+
+Normalization lives inside each module as buffers (saved in its state dict):
+inputs are standardized with the training data's mean and standard deviation,
+outputs are de-standardized, so a caller never sees normalized values. State
+coordinates listed in ``angle_indices`` enter as (cos, sin), which makes every
+network 2π-periodic in them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from solvers.exceptions import ProblemError
+
+__all__ = ["MLP", "DynamicsNet", "PolicyNet", "BarrierNet", "build_network", "NETWORKS"]
+
+_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "softplus": nn.Softplus}
+
+
+class MLP(nn.Module):
+    """Fully connected network ``in_dim -> hidden... -> out_dim`` with one activation."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], activation: str):
+        super().__init__()
+        if activation not in _ACTIVATIONS:
+            raise ProblemError(
+                f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
+        layers: list[nn.Module] = []
+        width = in_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), _ACTIVATIONS[activation]()]
+            width = h
+        layers.append(nn.Linear(width, out_dim))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net(z)
+
+
+class _Features(nn.Module):
+    """Raw (x[, u]) -> standardized features, angles as (cos, sin)."""
+
+    plain: torch.Tensor
+    angles: torch.Tensor
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __init__(self, state_dim: int, input_dim: int, angle_indices: tuple[int, ...]):
+        super().__init__()
+        bad = [i for i in angle_indices if not 0 <= i < state_dim]
+        if bad:
+            raise ProblemError(f"angle_indices {bad} out of range for state_dim={state_dim}")
+        self.state_dim = state_dim
+        self.input_dim = input_dim
+        self.angle_indices = tuple(int(i) for i in angle_indices)
+        plain = [i for i in range(state_dim) if i not in self.angle_indices]
+        self.register_buffer("plain", torch.tensor(plain, dtype=torch.long), persistent=False)
+        self.register_buffer(
+            "angles", torch.tensor(self.angle_indices, dtype=torch.long), persistent=False
+        )
+        self.dim = len(plain) + 2 * len(self.angle_indices) + input_dim
+        self.register_buffer("mean", torch.zeros(self.dim))
+        self.register_buffer("std", torch.ones(self.dim))
+
+    def raw(self, x: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+        parts = [x.index_select(-1, self.plain)]
+        if self.angle_indices:
+            a = x.index_select(-1, self.angles)
+            parts += [torch.cos(a), torch.sin(a)]
+        if u is not None:
+            parts.append(u)
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+        return (self.raw(x, u) - self.mean) / self.std
+
+    def fit(self, x: torch.Tensor, u: torch.Tensor | None = None) -> None:
+        z = self.raw(x, u)
+        self.mean.copy_(z.mean(0))
+        self.std.copy_(z.std(0).clamp(min=1e-6))
+
+
+def _check_batch(name: str, t: torch.Tensor, dim: int) -> None:
+    if t.dim() != 2 or t.shape[1] != dim:
+        raise ProblemError(f"{name} must have shape (N, {dim}), got {tuple(t.shape)}")
+
+
+class DynamicsNet(nn.Module):
+    """F_θ(x, u) = μ_f + σ_f ⊙ MLP(features(x, u)), (N, n) in state units per second."""
+
+    kind = "dynamics"
+    out_mean: torch.Tensor
+    out_std: torch.Tensor
+
+    def __init__(
+        self,
+        state_dim: int,
+        input_dim: int,
+        hidden: tuple[int, ...] = (128,) * 4,
+        activation: str = "tanh",
+        angle_indices: tuple[int, ...] = (),
+    ):
+        super().__init__()
+        self.state_dim, self.input_dim = int(state_dim), int(input_dim)
+        self.hidden, self.activation = tuple(int(h) for h in hidden), activation
+        self.features = _Features(self.state_dim, self.input_dim, tuple(angle_indices))
+        self.mlp = MLP(self.features.dim, self.state_dim, self.hidden, activation)
+        self.register_buffer("out_mean", torch.zeros(self.state_dim))
+        self.register_buffer("out_std", torch.ones(self.state_dim))
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        _check_batch("x", x, self.state_dim)
+        _check_batch("u", u, self.input_dim)
+        return self.out_mean + self.out_std * self.mlp(self.features(x, u))
+
+    def fit_normalization(self, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor) -> None:
+        """Standardize with samples x (N,n), u (N,m) and ẋ estimates (N,n)."""
+        with torch.no_grad():
+            self.features.fit(x, u)
+            self.out_mean.copy_(xdot.mean(0))
+            self.out_std.copy_(xdot.std(0).clamp(min=1e-6))
+
+    def architecture(self) -> dict[str, Any]:
+        """JSON-able constructor arguments."""
+        return _arch(self)
+
+
+class PolicyNet(nn.Module):
+    """π_θ(x) = sat(μ_u + σ_u ⊙ MLP(features(x))), (N, m) in input units.
+
+    ``saturation`` r (optional) bounds the output smoothly, ``‖π_θ‖ < r``: the expert
+    ignores U, and tracking a policy far outside U makes u̇ so large that the
+    zero-order-hold step leaves U between samples (see learning.training).
+    """
+
+    kind = "policy"
+    out_mean: torch.Tensor
+    out_std: torch.Tensor
+
+    def __init__(
+        self,
+        state_dim: int,
+        input_dim: int,
+        hidden: tuple[int, ...] = (128,) * 2,
+        activation: str = "relu",
+        angle_indices: tuple[int, ...] = (),
+        saturation: float | None = None,
+    ):
+        super().__init__()
+        self.state_dim, self.input_dim = int(state_dim), int(input_dim)
+        self.hidden, self.activation = tuple(int(h) for h in hidden), activation
+        if saturation is not None and not (float(saturation) > 0):
+            raise ProblemError(f"saturation must be None or a positive radius, got {saturation}")
+        self.saturation = None if saturation is None else float(saturation)
+        self.features = _Features(self.state_dim, 0, tuple(angle_indices))
+        self.mlp = MLP(self.features.dim, self.input_dim, self.hidden, activation)
+        self.register_buffer("out_mean", torch.zeros(self.input_dim))
+        self.register_buffer("out_std", torch.ones(self.input_dim))
+
+    def raw(self, x: torch.Tensor) -> torch.Tensor:
+        """The regression output, before the optional saturation (N, m)."""
+        _check_batch("x", x, self.state_dim)
+        return self.out_mean + self.out_std * self.mlp(self.features(x))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.raw(x)
+        if self.saturation is None:
+            return z
+        # smooth radial saturation r·tanh(‖z‖/r)·z/‖z‖: direction kept, ‖π‖ < r
+        r = self.saturation
+        norm = torch.sqrt((z * z).sum(-1, keepdim=True) + 1e-12)
+        return z * (r * torch.tanh(norm / r) / norm)
+
+    def fit_normalization(self, x: torch.Tensor, u: torch.Tensor) -> None:
+        """Standardize with expert states x (N,n) and inputs u (N,m)."""
+        with torch.no_grad():
+            self.features.fit(x)
+            self.out_mean.copy_(u.mean(0))
+            self.out_std.copy_(u.std(0).clamp(min=1e-6))
+
+    def architecture(self) -> dict[str, Any]:
+        """JSON-able constructor arguments."""
+        return _arch(self)
+
+
+class BarrierNet(nn.Module):
+    """h_θ(x, u) = scale · MLP(features(x, u)), (N,); h ≥ 0 safe."""
+
+    kind = "barrier"
+    out_scale: torch.Tensor
+
+    def __init__(
+        self,
+        state_dim: int,
+        input_dim: int,
+        hidden: tuple[int, ...] = (128,) * 4,
+        activation: str = "relu",
+        angle_indices: tuple[int, ...] = (),
+    ):
+        super().__init__()
+        self.state_dim, self.input_dim = int(state_dim), int(input_dim)
+        self.hidden, self.activation = tuple(int(h) for h in hidden), activation
+        self.features = _Features(self.state_dim, self.input_dim, tuple(angle_indices))
+        self.mlp = MLP(self.features.dim, 1, self.hidden, activation)
+        self.register_buffer("out_scale", torch.ones(()))
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        _check_batch("x", x, self.state_dim)
+        _check_batch("u", u, self.input_dim)
+        return self.out_scale * self.mlp(self.features(x, u))[:, 0]
+
+    def fit_normalization(self, x: torch.Tensor, u: torch.Tensor, scale: float = 1.0) -> None:
+        """Standardize with samples x (N,n), u (N,m); ``scale`` sets the units of h."""
+        with torch.no_grad():
+            self.features.fit(x, u)
+            self.out_scale.fill_(float(scale))
+
+    def architecture(self) -> dict[str, Any]:
+        """JSON-able constructor arguments."""
+        return _arch(self)
+
+
+NETWORKS: dict[str, type[nn.Module]] = {
+    "dynamics": DynamicsNet,
+    "policy": PolicyNet,
+    "barrier": BarrierNet,
+}
+
+
+def _arch(module: Any) -> dict[str, Any]:
+    extra = {"saturation": module.saturation} if module.kind == "policy" else {}
+    return {
+        **extra,
+        "kind": module.kind,
+        "state_dim": module.state_dim,
+        "input_dim": module.input_dim,
+        "hidden": list(module.hidden),
+        "activation": module.activation,
+        "angle_indices": list(module.features.angle_indices),
+    }
+
+
+def build_network(arch: dict[str, Any]) -> nn.Module:
+    """A fresh network from its ``architecture()`` dict."""
+    try:
+        cls = NETWORKS[arch["kind"]]
+        extra = {"saturation": arch.get("saturation")} if arch["kind"] == "policy" else {}
+        return cls(  # type: ignore[call-arg]
+            int(arch["state_dim"]),
+            int(arch["input_dim"]),
+            tuple(arch["hidden"]),
+            str(arch["activation"]),
+            tuple(arch.get("angle_indices", ())),
+            **extra,
+        )
+    except (KeyError, TypeError, ValueError) as err:
+        raise ProblemError(f"not a valid network architecture {arch!r}: {err}") from err

@@ -1,0 +1,318 @@
+"""Named settings of the learning pipeline: ``small`` (tests, demo) and ``paper`` (DESIGN §3).
+
+A preset is a frozen dataclass of frozen dataclasses; ``get_preset(name)``
+rejects unknown names, and ``Preset.replace`` gives a validated variant::
+
+    preset = get_preset("small").replace(data={"n_random": 20})
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from solvers.exceptions import ProblemError
+
+__all__ = ["DataSettings", "TrainSettings", "EvalSettings", "Preset", "PRESETS", "get_preset"]
+
+
+def _positive(name: str, value: float, integer: bool = False) -> None:
+    if integer and (not isinstance(value, int) or isinstance(value, bool)):
+        raise ProblemError(f"{name} must be an int, got {value!r}")
+    if not math.isfinite(float(value)) or value <= 0:
+        raise ProblemError(f"{name} must be finite and positive, got {value!r}")
+
+
+def _fraction(name: str, value: float) -> None:
+    if not (0.0 <= float(value) <= 1.0):
+        raise ProblemError(f"{name} must lie in [0, 1], got {value!r}")
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    """Sizes and sampling of the three data sets (DESIGN §3)."""
+
+    dt: float = 0.1
+    """Control and sampling period Δt (s)."""
+    n_random: int = 1000
+    """D_F: number of random-input trajectories."""
+    random_horizon: float = 10.0
+    """D_F: length T of each random-input trajectory (s)."""
+    random_input_bound: float = 1.0
+    """D_F: inputs are uniform in [−bound, bound]^m, held over each Δt."""
+    n_expert: int = 1000
+    """D_c: number of expert (NMPC) trajectories."""
+    expert_horizon: float = 10.0
+    """D_c: longest expert trajectory (s)."""
+    expert_stop_at_goal: bool = True
+    """D_c: end an expert trajectory ``expert_extra_steps`` after the goal is reached."""
+    expert_extra_steps: int = 5
+    """D_c: steps recorded after the goal is reached (teach the policy to stop)."""
+    expert: str = "nmpc"
+    """D_c: ``"nmpc"`` (safefilter.nmpc, constraints="expert") or ``"nominal"`` (the
+    system's hand-written go-to-goal law; vehicle only — fast, for tests)."""
+    nmpc_horizon: int = 20
+    """D_c: NMPC prediction horizon (steps)."""
+    nmpc_solver: str = "ipopt"
+    """D_c: NMPC NLP solver."""
+    n_labelled: int = 10_000
+    """D_h: labelled (x, u) training samples."""
+    n_labelled_test: int = 10_000
+    """D_h_test: held-out labelled samples (a separate seed stream)."""
+    state_pad: float = 0.1
+    """D_h: the state box X is padded by this much on every side (state units)."""
+    input_pad: float = 0.2
+    """D_h: the input box around U is padded by this much (input units)."""
+    near_obstacle_fraction: float = 0.35
+    """D_h: fraction of samples with the position near an obstacle surface."""
+    near_input_fraction: float = 0.35
+    """D_h: fraction of samples with the input near the boundary of U."""
+    near_width: float = 0.05
+    """D_h: standard deviation of the offset from a boundary (position / input units)."""
+    state_margin: float = 0.0
+    """D_h: a position is labelled safe only with clearance > state_margin (m)."""
+    input_margin: float = 0.02
+    """D_h: an input is labelled safe only with ‖u‖ ≤ r_U − input_margin; a small
+    margin keeps the learned zero level set inside U (0 input violations)."""
+    test_uniform: bool = True
+    """D_h_test: uniform over the padded box (no near-boundary oversampling), so its sign
+    accuracy measures the whole box; the near-boundary accuracy is reported apart."""
+    shard_size: int = 100
+    """Trajectories (D_F, D_c) or 10·shard_size samples (D_h) per shard."""
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "random_horizon", "random_input_bound", "expert_horizon", "near_width"):
+            _positive(name, getattr(self, name))
+        for name in (
+            "n_random",
+            "n_expert",
+            "n_labelled",
+            "n_labelled_test",
+            "shard_size",
+            "nmpc_horizon",
+        ):
+            _positive(name, getattr(self, name), integer=True)
+        _fraction("near_obstacle_fraction", self.near_obstacle_fraction)
+        _fraction("near_input_fraction", self.near_input_fraction)
+        if self.near_obstacle_fraction + self.near_input_fraction > 1.0:
+            raise ProblemError("near_obstacle_fraction + near_input_fraction must be <= 1")
+        if self.expert not in ("nmpc", "nominal"):
+            raise ProblemError(f"expert must be 'nmpc' or 'nominal', got {self.expert!r}")
+        if self.state_pad < 0 or self.input_pad < 0 or self.state_margin < 0:
+            raise ProblemError("state_pad, input_pad and state_margin must be >= 0")
+        if self.input_margin < 0 or self.expert_extra_steps < 0:
+            raise ProblemError("input_margin and expert_extra_steps must be >= 0")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Optimisation settings of the three networks (Adam, early stopping)."""
+
+    validation_fraction: float = 0.1
+    """Share of each data set held out for early stopping (trajectory-wise for D_F)."""
+    dynamics_epochs: int = 200
+    dynamics_batch: int = 1024
+    dynamics_lr: float = 2e-3
+    rollout_steps: int = 0
+    """Multi-step rollout loss over windows of this many steps (0: one-step loss only)."""
+    rollout_weight: float = 1.0
+    """Weight of the rollout loss relative to the one-step loss."""
+    rollout_batch: int = 256
+    """Windows per rollout-loss batch."""
+    policy_epochs: int = 300
+    policy_batch: int = 512
+    policy_lr: float = 2e-3
+    policy_saturation: float | None = 0.9
+    """π_θ's output is smoothly saturated to this fraction of r_U (None: not at all).
+    [choice] The expert ignores U (up to ‖u‖ ≈ 2.5 on the vehicle); tracking it with
+    K·Δt = 1 makes u̇ so large that the zero-order-hold step overshoots the input set
+    even with the analytic oracle (measured: 498 violation steps in 20 starts)."""
+    barrier_epochs: int = 400
+    barrier_batch: int = 512
+    barrier_lr: float = 2e-3
+    barrier_activation: str = "relu"
+    """``"relu"`` (the paper) or ``"softplus"`` (smooth ∂h/∂u); see DESIGN §3."""
+    barrier_eps: float = 0.01
+    """ε, the margin of the ICBF term."""
+    barrier_v_max: float = 1.0
+    """v_max, the bound on the correction ‖v‖ in the ICBF term."""
+    barrier_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Weights of the (safe, unsafe, ICBF) terms."""
+    barrier_shaping: float = 0.0
+    """[choice] Weight of the structured-target term (``learning.shaping``); 0 is the
+    paper's loss alone. Measured on the vehicle ``small`` run: without it h_θ is a
+    plateau with a thin wall at the obstacle and the learned filter collides."""
+    barrier_alpha: float = 5.0
+    """α of the structured target's obstacle rows (1/s)."""
+    barrier_inflate: float = 0.03
+    """Obstacle inflation of the structured target (m): a margin for the fit error of h_θ."""
+    patience: int = 30
+    """Early stopping: epochs without a better validation loss."""
+    lr_decay: float = 0.1
+    """The learning rate decays (cosine) to lr · lr_decay over the epochs."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "dynamics_epochs",
+            "dynamics_batch",
+            "policy_epochs",
+            "policy_batch",
+            "barrier_epochs",
+            "barrier_batch",
+            "patience",
+            "rollout_batch",
+        ):
+            _positive(name, getattr(self, name), integer=True)
+        for name in ("dynamics_lr", "policy_lr", "barrier_lr", "barrier_v_max"):
+            _positive(name, getattr(self, name))
+        _fraction("validation_fraction", self.validation_fraction)
+        _fraction("lr_decay", self.lr_decay)
+        if self.policy_saturation is not None:
+            _positive("policy_saturation", self.policy_saturation)
+        if self.rollout_steps < 0 or self.rollout_weight < 0 or self.barrier_eps < 0:
+            raise ProblemError("rollout_steps, rollout_weight and barrier_eps must be >= 0")
+        if self.barrier_activation not in ("relu", "softplus", "tanh"):
+            raise ProblemError(
+                f"barrier_activation must be 'relu', 'softplus' or 'tanh', "
+                f"got {self.barrier_activation!r}"
+            )
+        if len(self.barrier_weights) != 3 or min(self.barrier_weights) < 0:
+            raise ProblemError("barrier_weights must be three non-negative floats")
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """Closed-loop evaluation (DESIGN §5) and the filter's constants."""
+
+    n_starts: int = 100
+    """Seeded initial states, drawn from a stream disjoint from the training draws."""
+    horizon: float = 10.0
+    """Closed-loop length (s)."""
+    goal_tolerance: float = 0.05
+    """Success: position within this distance of the goal (ε₁)."""
+    gamma: float = 1.0
+    """γ₀ of the learned filter's linear class-K γ(h) = γ₀ h (1/s); also used in training."""
+    gain: float = 10.0
+    """K of the tracking law φ = ∂π/∂x·F − K(u − π) (1/s)."""
+    oracle_alpha: float = 5.0
+    """α of the analytic oracle's obstacle rows."""
+    oracle_gamma: float = 5.0
+    """γ₀ of the analytic oracle (DESIGN §4: γ₀ ≥ α)."""
+    n_rollouts: int = 100
+    """Held-out random-input trajectories for F_θ's 10 s rollout error."""
+    modes: tuple[str, ...] = ("closed_form", "qp")
+    """Filter modes evaluated for the learned controller."""
+
+    def __post_init__(self) -> None:
+        for name in ("n_starts", "n_rollouts"):
+            _positive(name, getattr(self, name), integer=True)
+        for name in ("horizon", "goal_tolerance", "gamma", "gain", "oracle_alpha", "oracle_gamma"):
+            _positive(name, getattr(self, name))
+        bad = [m for m in self.modes if m not in ("closed_form", "qp")]
+        if bad or not self.modes:
+            raise ProblemError(f"modes must be a non-empty subset of closed_form, qp; got {bad}")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named, complete setting of data generation, training and evaluation."""
+
+    name: str
+    data: DataSettings = field(default_factory=DataSettings)
+    train: TrainSettings = field(default_factory=TrainSettings)
+    evaluation: EvalSettings = field(default_factory=EvalSettings)
+
+    def replace(self, **groups: Any) -> Preset:
+        """A copy with some fields changed: ``replace(data={"n_random": 20})``.
+
+        Unknown groups or field names raise ProblemError.
+        """
+        changes: dict[str, Any] = {}
+        for group, values in groups.items():
+            if group not in ("data", "train", "evaluation", "name"):
+                raise ProblemError(
+                    f"unknown preset group {group!r}; expected data, train, evaluation or name"
+                )
+            if group == "name":
+                changes["name"] = str(values)
+                continue
+            current = getattr(self, group)
+            known = {f.name for f in dataclasses.fields(current)}
+            unknown = set(values) - known
+            if unknown:
+                raise ProblemError(
+                    f"unknown {group} settings {sorted(unknown)}; known: {sorted(known)}"
+                )
+            changes[group] = dataclasses.replace(current, **values)
+        return dataclasses.replace(self, **changes)
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-friendly dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Preset:
+        """Inverse of ``as_dict``; unknown fields raise ProblemError."""
+        try:
+            train = dict(data["train"])
+            train["barrier_weights"] = tuple(train.get("barrier_weights", (1.0, 1.0, 1.0)))
+            evaluation = dict(data["evaluation"])
+            evaluation["modes"] = tuple(evaluation.get("modes", ("closed_form", "qp")))
+            return cls(
+                name=str(data["name"]),
+                data=DataSettings(**data["data"]),
+                train=TrainSettings(**train),
+                evaluation=EvalSettings(**evaluation),
+            )
+        except (KeyError, TypeError) as err:
+            raise ProblemError(f"not a valid preset dict: {err}") from err
+
+
+PRESETS: dict[str, Preset] = {
+    # Seconds to a few minutes on 2 cores: the tests and `make demo`.
+    "small": Preset(
+        name="small",
+        data=DataSettings(
+            n_random=120,
+            n_expert=60,
+            n_labelled=6000,
+            n_labelled_test=3000,
+            shard_size=30,
+        ),
+        train=TrainSettings(
+            dynamics_epochs=60,
+            dynamics_batch=512,
+            policy_epochs=150,
+            policy_batch=256,
+            barrier_epochs=150,
+            barrier_batch=256,
+            patience=25,
+        ),
+        evaluation=EvalSettings(n_starts=20, n_rollouts=20),
+    ),
+    # DESIGN §3's sizes.
+    "paper": Preset(
+        name="paper",
+        data=DataSettings(),
+        train=TrainSettings(
+            dynamics_epochs=60,
+            dynamics_batch=1024,
+            rollout_steps=0,
+            policy_epochs=200,
+            barrier_epochs=400,
+            patience=40,
+        ),
+        evaluation=EvalSettings(),
+    ),
+}
+
+
+def get_preset(name: str | Preset) -> Preset:
+    """The preset called ``name`` (``"small"`` or ``"paper"``); a Preset passes through."""
+    if isinstance(name, Preset):
+        return name
+    if name not in PRESETS:
+        raise ProblemError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]

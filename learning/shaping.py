@@ -1,0 +1,55 @@
+"""A structured target that gives h_θ the shape an ICBF needs (our [choice]).
+
+Trained on the hinge terms alone, h_θ settles just above zero on the whole
+safe set and drops to negative in a thin wall at the obstacle boundary: ∂h/∂x·F
+is ~0 until the wall, so q = −(∂h/∂x·F + ∂h/∂u·φ + γh) < 0 and the filter does
+nothing until the state is inside the wall, which one Δt step crosses
+(measured on the vehicle's ``small`` run: h_θ ≈ 0.038 constant up to the
+collision). The obstacles and U are known even when F is not, so we add a
+distillation term towards the ICBF built from the known geometry and the
+*learned* dynamics::
+
+    h_i = 2(p − c_i)·ṗ_θ(x,u) + α(‖p − c_i‖² − r_i²),   ṗ_θ = position part of F_θ
+    h_U = r_U² − ‖u − c_U‖²,                           target = softmin_β(h_1..h_M, h_U)
+
+(DESIGN §4's analytic rows with F_θ in place of F). It applies where the
+position derivative depends on u (the vehicle); for systems of higher relative
+degree the target has ∂/∂u = 0 near obstacles and the term is off by default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["structured_target"]
+
+
+def structured_target(
+    system: Any, alpha: float = 5.0, beta: float = 15.0, inflate: float = 0.0
+) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """``target(x (N,n), u (N,m), f (N,n)) -> (N,)`` for ``system``'s obstacles and U.
+
+    ``inflate`` (m) grows every obstacle radius: a margin for h_θ's fit error.
+    """
+    index = torch.as_tensor(
+        np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)
+    )
+    centers = torch.as_tensor(system.obstacles.centers, dtype=torch.float32)
+    radii = torch.as_tensor(system.obstacles.radii + inflate, dtype=torch.float32)
+    ball = system.input_set
+    u_center = torch.as_tensor(ball.center, dtype=torch.float32)
+    r_u = float(ball.radius)
+
+    def target(x: torch.Tensor, u: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        p, pdot = x[:, index], f[:, index]
+        d = p[:, None, :] - centers.to(x)
+        h_obs = 2.0 * (d * pdot[:, None, :]).sum(-1) + alpha * ((d * d).sum(-1) - radii.to(x) ** 2)
+        h_u = r_u**2 - ((u - u_center.to(u)) ** 2).sum(-1)
+        rows = torch.cat([h_obs, h_u[:, None]], dim=1)
+        return -torch.logsumexp(-beta * rows, dim=1) / beta
+
+    return target

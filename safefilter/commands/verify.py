@@ -1,0 +1,280 @@
+"""``safefilter verify RUN_DIR``: the sampling-based ICBF verification report of a learned run.
+
+::
+
+    safefilter verify RUN_DIR [--resolution N | --samples K] [--out DIR] [--refine ROUNDS]
+
+Loads the run with ``learning.checkpoints.load_run``, checks h_θ with F_θ and the
+learned φ over the system's state box and the input set's bounding box, both
+padded (by the run's data-generation pads when run.json records them), with the
+labels of DESIGN §3 (safe iff the position is outside every obstacle and
+u ∈ U), prints a summary and writes report.json / report.html /
+counterexamples.npz to ``--out`` (default ``RUN_DIR/verification``). With
+``--refine R`` the counterexample loop fine-tunes a copy of h_θ for at most R
+rounds and writes the refined barrier and the final report to ``OUT/refined``;
+the run's own checkpoint is not touched.
+
+This module is a composition root (it imports ``learning`` and ``verification``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command's options."""
+    p = argparse.ArgumentParser(
+        prog="safefilter verify",
+        description="Sampling-based ICBF verification report of a learned run (DESIGN §7).",
+    )
+    p.add_argument("run_dir", type=Path, help="run folder with run.json and models/")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--resolution",
+        type=int,
+        default=None,
+        help="full grid with N cells per dimension of (x, u)",
+    )
+    g.add_argument("--samples", type=int, default=None, help="K Sobol' points")
+    p.add_argument("--out", type=Path, default=None, help="output folder (RUN_DIR/verification)")
+    p.add_argument(
+        "--refine",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="counterexample-guided fine-tuning rounds (0: none)",
+    )
+    p.add_argument(
+        "--v-max",
+        type=float,
+        default=None,
+        help="bound on ||v|| (default: the run's barrier_v_max, else 1)",
+    )
+    p.add_argument("--p-tol", type=float, default=1e-6, help="||p|| counted as zero")
+    p.add_argument(
+        "--state-pad",
+        type=float,
+        default=None,
+        help="padding of the state box (default: the run's state_pad, else 0.1)",
+    )
+    p.add_argument(
+        "--input-pad",
+        type=float,
+        default=None,
+        help="padding of U's bounding box (default: the run's input_pad, else 0.2)",
+    )
+    p.add_argument("--chunk-size", type=int, default=65536)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (default 1: fastest on a shared 2-core CPU)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--refine-steps", type=int, default=300, help="Adam steps per round")
+    p.add_argument(
+        "--lipschitz-pairs",
+        type=int,
+        default=20000,
+        help="random pairs of the empirical Lipschitz estimate",
+    )
+    return p
+
+
+def _three(values: Any) -> tuple[float, float, float]:
+    a, b, c = (float(v) for v in values)
+    return a, b, c
+
+
+def _find(config: Any, key: str) -> Any:
+    """The first value stored under ``key`` anywhere in a nested dict (None if absent)."""
+    if isinstance(config, dict):
+        if key in config:
+            return config[key]
+        for v in config.values():
+            found = _find(v, key)
+            if found is not None:
+                return found
+    return None
+
+
+class _SharedDynamics:
+    """F_θ that returns its last value when called again on the same tensors.
+
+    ``icbf_pq_torch`` evaluates F(x, u) and then φ(x, u), and the learned φ evaluates
+    F(x, u) again inside; sharing the value saves one dynamics pass per point.
+    """
+
+    def __init__(self, module: Any) -> None:
+        import threading
+
+        self.module = module
+        # One cache per thread; the tensors themselves are kept, so their ids cannot be
+        # reused while cached.
+        self._local = threading.local()
+
+    def __call__(self, x: Any, u: Any) -> Any:
+        a = getattr(self._local, "args", None)
+        if a is None or a[0] is not x or a[1] is not u or (a[2], a[3]) != (x._version, u._version):
+            self._local.value = self.module(x, u)
+            self._local.args = (x, u, x._version, u._version)
+        return self._local.value
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command; returns 0 on success, 2 on bad input."""
+    args = build_parser().parse_args(argv)
+
+    from learning.checkpoints import load_run
+    from learning.data import load_dataset
+    from learning.phi import LearnedPhi
+    from solvers.exceptions import SafeFilterError
+    from verification import system_labels, verify_icbf
+
+    try:
+        run = load_run(args.run_dir)
+    except SafeFilterError as err:
+        print(f"safefilter verify: {err}", file=sys.stderr)
+        return 2
+    system = run.system
+    dynamics = _SharedDynamics(run.dynamics)
+    phi = LearnedPhi(run.policy, dynamics, run.gain, simple=bool(getattr(run.phi, "simple", False)))
+    state_pad = args.state_pad if args.state_pad is not None else _find(run.config, "state_pad")
+    input_pad = args.input_pad if args.input_pad is not None else _find(run.config, "input_pad")
+    state_pad = 0.1 if state_pad is None else float(state_pad)
+    input_pad = 0.2 if input_pad is None else float(input_pad)
+    v_max = args.v_max if args.v_max is not None else _find(run.config, "barrier_v_max")
+    v_max = 1.0 if v_max is None else float(v_max)
+    xb = system.state_box().padded(state_pad)
+    ub = system.input_set.bounding_box().padded(input_pad)
+    u_set = system.input_set.bounding_box()
+    labels = system_labels(system)
+    out = args.out or (args.run_dir / "verification")
+    command = ["safefilter", "verify", *(sys.argv[1:] if argv is None else argv)]
+    kw: dict[str, Any] = dict(
+        gamma=run.gamma,
+        v_max=v_max,
+        p_tol=args.p_tol,
+        safe=labels,
+        seed=args.seed,
+        chunk_size=args.chunk_size,
+        progress=not args.no_progress,
+        u_lb=u_set.lo,
+        u_ub=u_set.hi,
+        dt=run.dt,
+        command=command,
+        lipschitz_pairs=args.lipschitz_pairs,
+        threads=args.threads,
+    )
+    if args.samples is not None:
+        kw["samples"] = args.samples
+    else:
+        kw["resolution"] = args.resolution
+    t0 = time.perf_counter()
+    try:
+        report = verify_icbf(run.barrier, dynamics, phi, (xb.lo, xb.hi), (ub.lo, ub.hi), **kw)
+    except SafeFilterError as err:
+        print(f"safefilter verify: {err}", file=sys.stderr)
+        return 2
+    paths = report.write(out)
+    print(f"safefilter verify {args.run_dir} ({system.name}): {time.perf_counter() - t0:.1f} s")
+    print(report.summary())
+    print(f"wrote {paths['json']}, {paths['html']}")
+    if args.refine > 0:
+        from learning.checkpoints import save_network
+        from learning.counterexamples import counterexample_loop
+
+        data_path = args.run_dir / "data" / "D_h.npz"
+        try:
+            d = load_dataset(data_path)
+            data = (d["states"], d["inputs"], d["safe"].astype(bool))
+        except SafeFilterError as err:
+            print(f"safefilter verify --refine: {err}", file=sys.stderr)
+            return 2
+        eps = _find(run.config, "barrier_eps")
+        weights = _find(run.config, "barrier_weights")
+        vkw = dict(kw)
+        vkw.update(figures=False, qp_crosscheck=0)
+
+        def verifier(h: Any) -> Any:
+            return verify_icbf(h, dynamics, phi, (xb.lo, xb.hi), (ub.lo, ub.hi), **vkw)
+
+        res = counterexample_loop(
+            run.barrier,
+            dynamics,
+            phi,
+            (xb.lo, xb.hi),
+            (ub.lo, ub.hi),
+            labels,
+            data,
+            gamma=run.gamma,
+            v_max=v_max,
+            rounds=args.refine,
+            steps=args.refine_steps,
+            eps=0.01 if eps is None else float(eps),
+            weights=(1.0, 1.0, 1.0) if weights is None else _three(weights),
+            seed=args.seed,
+            verifier=verifier,
+        )
+        rdir = Path(out) / "refined"
+        kw_final = dict(kw)
+        kw_final["command"] = command + ["(refined)"]
+        final = verify_icbf(res.barrier, dynamics, phi, (xb.lo, xb.hi), (ub.lo, ub.hi), **kw_final)
+        final.write(rdir)
+        save_network(
+            res.barrier,
+            rdir / "barrier",
+            info={
+                "refined_from": str(args.run_dir),
+                "rounds": len(res.history) - 1,
+                "best_round": res.best_round,
+            },
+        )
+        history = [
+            {k: v for k, v in h.items() if k != "rates"}
+            | {
+                "rates": {
+                    c: (None if r is None or (isinstance(r, float) and math.isnan(r)) else r)
+                    for c, r in h["rates"].items()
+                }
+            }
+            for h in res.history
+        ]
+        (rdir / "refinement.json").write_text(
+            json.dumps(
+                {
+                    "converged": res.converged,
+                    "best_round": res.best_round,
+                    "residual": res.residual(),
+                    "history": history,
+                },
+                indent=2,
+                default=float,
+            )
+        )
+        print(
+            f"refinement: {len(res.history) - 1} rounds, best round {res.best_round}, "
+            f"converged={res.converged}, "
+            f"residual={res.residual()}"
+        )
+        for h in res.history:
+            print(
+                f"  round {h['round']}: "
+                + ", ".join(
+                    f"{c}={h['violations'][c]}"
+                    for c in ("icbf_condition", "bounded_icbf_condition", "label_agreement")
+                )
+            )
+        print(final.summary())
+        print(f"wrote {rdir}")
+    return 0

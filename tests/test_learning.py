@@ -1,0 +1,351 @@
+"""Tests of the learning pipeline (issue 5, item 8): tiny problems, fixed seeds."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import learning  # noqa: E402
+from learning.checkpoints import load_network, load_run, save_network  # noqa: E402
+from learning.data import (  # noqa: E402
+    expert_trajectories,
+    generate_data,
+    label_safe,
+    labelled_samples,
+    load_dataset,
+    rng_for,
+)
+from learning.learned_filter import filter_from_modules  # noqa: E402
+from learning.networks import BarrierNet, DynamicsNet, PolicyNet  # noqa: E402
+from learning.phi import LearnedPhi  # noqa: E402
+from learning.presets import get_preset  # noqa: E402
+from learning.training import sign_accuracy, train_barrier  # noqa: E402
+from safefilter import TrackingLaw, Vehicle, simulate, trajectory_metrics  # noqa: E402
+from safefilter.integrators import rk4_step  # noqa: E402
+from safefilter.torch_models import TorchDynamics, TorchPolicy, icbf_pq_torch  # noqa: E402
+from solvers.exceptions import ProblemError  # noqa: E402
+
+torch.set_num_threads(1)
+
+TINY = get_preset("small").replace(
+    name="tiny",
+    data={
+        "n_random": 6,
+        "random_horizon": 2.0,
+        "n_expert": 4,
+        "expert": "nominal",
+        "n_labelled": 400,
+        "n_labelled_test": 200,
+        "shard_size": 3,
+    },
+    train={"dynamics_epochs": 3, "policy_epochs": 3, "barrier_epochs": 3},
+    evaluation={"n_starts": 2, "n_rollouts": 3, "horizon": 1.0, "modes": ("closed_form",)},
+)
+
+
+class VehicleTorch(torch.nn.Module):
+    """The true vehicle dynamics as a torch module (batched)."""
+
+    def forward(self, x, u):
+        v, psi = u[:, 0], x[:, 2]
+        return torch.stack(
+            [v * torch.cos(psi), v * torch.sin(psi), v * torch.tan(u[:, 1]) / 0.1], dim=-1
+        )
+
+
+class GoalPolicy(torch.nn.Module):
+    """A smooth go-to-goal law in torch: speed towards the origin, steer onto it."""
+
+    def forward(self, x):
+        ex, ey = -x[:, 0], -x[:, 1]
+        err = torch.atan2(ey, ex) - x[:, 2]
+        dist = torch.sqrt(ex**2 + ey**2 + 1e-9)
+        return torch.stack(
+            [0.3 * torch.tanh(3 * dist) * torch.cos(err), 0.3 * torch.sin(err)], dim=-1
+        )
+
+
+class AnalyticBarrier(torch.nn.Module):
+    """Soft-min of the vehicle's analytic rows (obstacle rows and 0.25 − ‖u‖²)."""
+
+    def __init__(self, vehicle, alpha=5.0, beta=15.0):
+        super().__init__()
+        self.c = torch.as_tensor(vehicle.obstacles.centers, dtype=torch.float32)
+        self.r = torch.as_tensor(vehicle.obstacles.radii, dtype=torch.float32)
+        self.alpha, self.beta = alpha, beta
+
+    def forward(self, x, u):
+        d = x[:, None, :2] - self.c.to(x.dtype)
+        head = torch.stack([torch.cos(x[:, 2]), torch.sin(x[:, 2])], -1)[:, None, :]
+        h_obs = 2 * u[:, None, 0] * (d * head).sum(-1) + self.alpha * (
+            (d * d).sum(-1) - self.r.to(x.dtype) ** 2
+        )
+        h_u = 0.25 - (u * u).sum(-1, keepdim=True)
+        rows = torch.cat([h_obs, h_u], dim=-1)
+        return -torch.logsumexp(-self.beta * rows, dim=-1) / self.beta
+
+
+def test_public_names_import():
+    for name in learning.__all__:
+        assert getattr(learning, name) is not None, name
+
+
+def test_presets_reject_unknown_names():
+    with pytest.raises(ProblemError, match="unknown preset"):
+        get_preset("huge")
+    with pytest.raises(ProblemError, match="unknown data settings"):
+        get_preset("small").replace(data={"n_trajectories": 3})
+    with pytest.raises(ProblemError):
+        get_preset("small").replace(train={"barrier_activation": "sigmoid"})
+    paper = get_preset("paper")
+    assert (
+        paper.data.n_random,
+        paper.data.n_expert,
+        paper.data.n_labelled,
+        paper.data.n_labelled_test,
+    ) == (1000, 1000, 10_000, 10_000)
+    assert paper.data.random_horizon == 10.0 and paper.data.dt == 0.1
+    assert type(paper).from_dict(json.loads(json.dumps(paper.as_dict()))) == paper
+
+
+def test_p_q_autograd_match_finite_differences():
+    torch.manual_seed(0)
+    h = BarrierNet(3, 2, activation="softplus", angle_indices=(2,)).double()
+    F = DynamicsNet(3, 2, angle_indices=(2,)).double()
+    pi = PolicyNet(3, 2, angle_indices=(2,)).double()
+    phi = LearnedPhi(pi, F, gain=10.0)
+    rng = np.random.default_rng(1)
+    x = torch.as_tensor(rng.uniform(-1, 1, (5, 3)))
+    u = torch.as_tensor(rng.uniform(-0.5, 0.5, (5, 2)))
+    gamma = 2.0
+    hv, p, q = icbf_pq_torch(h, F, phi, x, u, gamma)
+    eps = 1e-6
+
+    def grad_fd(fn, z, other, wrt_x):
+        cols = []
+        for j in range(z.shape[1]):
+            d = torch.zeros_like(z)
+            d[:, j] = eps
+            plus = fn(z + d, other) if wrt_x else fn(other, z + d)
+            minus = fn(z - d, other) if wrt_x else fn(other, z - d)
+            cols.append((plus - minus) / (2 * eps))
+        return torch.stack(cols, dim=-1)
+
+    with torch.no_grad():
+        dh_dx = grad_fd(h, x, u, True)
+        dh_du = grad_fd(h, u, x, False)
+        q_fd = -((dh_dx * F(x, u)).sum(-1) + (dh_du * phi(x, u)).sum(-1) + gamma * h(x, u))
+    np.testing.assert_allclose(p.numpy(), dh_du.numpy(), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(q.numpy(), q_fd.numpy(), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(hv.numpy(), h(x, u).detach().numpy())
+
+
+def test_phi_jvp_matches_tracking_law_and_jacobian():
+    torch.manual_seed(2)
+    F = DynamicsNet(3, 2, angle_indices=(2,)).double()
+    pi = PolicyNet(3, 2, angle_indices=(2,)).double()
+    phi = LearnedPhi(pi, F, gain=10.0)
+    rng = np.random.default_rng(3)
+    x, u = rng.uniform(-1, 1, (4, 3)), rng.uniform(-0.5, 0.5, (4, 2))
+    batched = phi(torch.as_tensor(x), torch.as_tensor(u)).detach().numpy()
+    law = TrackingLaw(TorchPolicy(pi, torch.float64), TorchDynamics(F, torch.float64), 10.0)
+    for i in range(4):
+        jac = torch.autograd.functional.jacobian(
+            lambda z: pi(z[None])[0], torch.as_tensor(x[i])
+        ).numpy()
+        f = TorchDynamics(F, torch.float64)(x[i], u[i])
+        pi_x = TorchPolicy(pi, torch.float64)(x[i])
+        naive = jac @ f - 10.0 * (u[i] - pi_x)
+        np.testing.assert_allclose(batched[i], naive, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(law(x[i], u[i]), naive, rtol=1e-9, atol=1e-12)
+
+
+def test_data_generation_deterministic_resumable_and_correct(tmp_path):
+    vehicle = Vehicle()
+    a = generate_data(tmp_path / "a", vehicle, TINY, seed=3, workers=1, progress=False)
+    b = generate_data(tmp_path / "b", vehicle, TINY, seed=3, workers=2, progress=False)
+    for name in a:
+        da, db = load_dataset(a[name]), load_dataset(b[name])
+        assert da.keys() == db.keys()
+        for key in da:
+            np.testing.assert_array_equal(da[key], db[key], err_msg=f"{name}.{key}")
+        meta = json.loads(a[name].with_suffix(".json").read_text())
+        assert meta["seed"] == 3 and meta["system"]["name"] == "vehicle" and meta["version"]
+    other = generate_data(tmp_path / "c", vehicle, TINY, seed=4, workers=1, progress=False)
+    assert not np.array_equal(
+        load_dataset(other["D_h"])["states"], load_dataset(a["D_h"])["states"]
+    )
+    # D_F obeys RK4 of the true model; labels follow the rule
+    df = load_dataset(a["D_F"])
+    assert df["states"].shape == (6, 21, 3) and df["inputs"].shape == (6, 20, 2)
+    assert np.abs(df["inputs"]).max() <= 1.0
+    step = rk4_step(vehicle.dynamics, df["states"][:, 4], df["inputs"][:, 4], 0.1)
+    np.testing.assert_allclose(step, df["states"][:, 5], atol=1e-12)
+    dh = load_dataset(a["D_h"])
+    np.testing.assert_array_equal(
+        dh["safe"], label_safe(vehicle, dh["states"], dh["inputs"], TINY.data)
+    )
+    assert 0.05 < dh["safe"].mean() < 0.95
+    # a rerun skips what is on disk; a deleted shard is regenerated identically
+    mtime = a["D_F"].stat().st_mtime_ns
+    shard = tmp_path / "a" / "data" / "shards" / "D_h" / "shard_00000.npz"
+    before = load_dataset(shard)
+    generate_data(tmp_path / "a", vehicle, TINY, seed=3, workers=1, progress=False)
+    assert a["D_F"].stat().st_mtime_ns == mtime
+    shard.unlink()
+    (tmp_path / "a" / "data" / "D_h.npz").unlink()
+    generate_data(tmp_path / "a", vehicle, TINY, seed=3, workers=1, progress=False)
+    np.testing.assert_array_equal(load_dataset(shard)["states"], before["states"])
+
+
+def test_labelled_samples_are_dense_near_boundaries():
+    vehicle = Vehicle()
+    s = labelled_samples(vehicle, 4000, TINY.data, rng_for(0, "D_h", 0))
+    near_obs = s["kind"] == 1
+    clearance = vehicle.obstacles.clearance(s["states"][:, :2])
+    assert np.median(np.abs(clearance[near_obs])) < 0.05
+    norms = np.linalg.norm(s["inputs"][s["kind"] == 2], axis=1)
+    assert np.median(np.abs(norms - 0.5)) < 0.05
+
+
+def test_checkpoint_round_trip_and_clear_errors(tmp_path):
+    torch.manual_seed(0)
+    net = BarrierNet(3, 2, activation="softplus", angle_indices=(2,))
+    net.fit_normalization(torch.randn(50, 3), torch.randn(50, 2), scale=0.7)
+    save_network(net, tmp_path / "barrier")
+    back = load_network(tmp_path / "barrier.pt", kind="barrier", state_dim=3, input_dim=2)
+    x, u = torch.randn(7, 3), torch.randn(7, 2)
+    assert torch.equal(net(x, u), back(x, u))
+    with pytest.raises(ProblemError, match="state_dim"):
+        load_network(tmp_path / "barrier", state_dim=12)
+    with pytest.raises(ProblemError, match="kind"):
+        load_network(tmp_path / "barrier", kind="dynamics")
+    # a state dict of other dimensions under a valid architecture
+    torch.save(BarrierNet(6, 2).state_dict(), tmp_path / "barrier.pt")
+    with pytest.raises(ProblemError, match="does not match"):
+        load_network(tmp_path / "barrier")
+    (tmp_path / "barrier.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ProblemError, match="corrupt"):
+        load_network(tmp_path / "barrier")
+    (tmp_path / "barrier.json").write_text("{ truncated")
+    with pytest.raises(ProblemError, match="corrupt"):
+        load_network(tmp_path / "barrier")
+    with pytest.raises(ProblemError, match="not found"):
+        load_network(tmp_path / "missing")
+    (tmp_path / "bad.npz").write_bytes(b"garbage")
+    with pytest.raises(ProblemError, match="corrupt"):
+        load_dataset(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("mode", ["closed_form", "qp"])
+def test_filter_from_user_modules_closed_loop(mode):
+    vehicle = Vehicle()
+    filt = filter_from_modules(
+        VehicleTorch(),
+        GoalPolicy(),
+        AnalyticBarrier(vehicle),
+        dt=0.1,
+        gamma=5.0,
+        mode=mode,
+        state_dim=3,
+        input_dim=2,
+    )
+    traj = simulate(vehicle, filt, np.array([0.45, 0.45, -2.3]), horizon=3.0, dt=0.1)
+    met = trajectory_metrics(vehicle, traj)
+    assert np.isfinite(traj.states).all() and np.isfinite(traj.inputs).all()
+    assert met.collisions == 0
+    assert np.linalg.norm(traj.inputs, axis=1).max() <= 0.5 + 1e-3
+    # it moved towards the goal
+    assert np.linalg.norm(traj.states[-1, :2]) < np.linalg.norm(traj.states[0, :2])
+
+
+def test_filter_from_modules_rejects_wrong_shapes():
+    with pytest.raises(ProblemError, match="dynamics must return"):
+        filter_from_modules(
+            lambda x, u: x[:, :2],
+            GoalPolicy(),
+            AnalyticBarrier(Vehicle()),
+            dt=0.1,
+            state_dim=3,
+            input_dim=2,
+        )
+
+
+@pytest.mark.slow
+def test_tiny_barrier_training_reaches_95_percent_sign_accuracy():
+    vehicle = Vehicle()
+    settings = TINY.data
+    train = labelled_samples(
+        vehicle,
+        4000,
+        settings.__class__(
+            **{**settings.__dict__, "near_obstacle_fraction": 0.2, "near_input_fraction": 0.2}
+        ),
+        rng_for(0, "D_h", 0),
+    )
+    test = labelled_samples(
+        vehicle,
+        2000,
+        settings.__class__(
+            **{**settings.__dict__, "near_obstacle_fraction": 0.0, "near_input_fraction": 0.0}
+        ),
+        rng_for(0, "D_h_test", 0),
+    )
+    ts = TINY.train.__class__(
+        **{**TINY.train.__dict__, "barrier_epochs": 80, "barrier_batch": 256, "patience": 60}
+    )
+    barrier, log = train_barrier(
+        train, VehicleTorch(), GoalPolicy(), ts, gamma=1.0, angles=(2,), seed=0, progress=False
+    )
+    acc = sign_accuracy(barrier, test["states"], test["inputs"], test["safe"])
+    assert acc >= 0.95, f"held-out sign accuracy {acc:.4f}"
+    assert log.rows and all(math.isfinite(r["val_loss"]) for r in log.rows)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("casadi") is None, reason="casadi missing")
+def test_nmpc_expert_data_reaches_the_goal():
+    try:
+        import safefilter.nmpc  # noqa: F401
+    except ImportError:
+        pytest.skip("safefilter.nmpc not available")
+    settings = TINY.data.__class__(**{**TINY.data.__dict__, "expert": "nmpc"})
+    data = expert_trajectories(Vehicle(), 2, settings, rng_for(0, "D_c", 0))
+    assert data["reached"].all()
+    assert data["states"].shape[1] == 3 and data["inputs"].shape == (len(data["states"]), 2)
+    assert np.isfinite(data["inputs"]).all()
+    first = data["trajectory"] == 0
+    end = data["states"][first][-1]
+    assert np.linalg.norm(end[:2]) < 0.1
+
+
+@pytest.mark.slow
+def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
+    import learning.commands as commands
+    import learning.pipeline as pipeline
+
+    monkeypatch.setattr(commands, "PRESETS", {**commands.PRESETS, "tiny": TINY})
+    monkeypatch.setattr("learning.presets.PRESETS", {**commands.PRESETS, "tiny": TINY})
+    out = tmp_path / "run"
+    common = ["vehicle", "--preset", "tiny", "--out", str(out), "--no-progress", "--workers", "1"]
+    assert commands.main(["datagen", *common]) == 0
+    assert commands.main(["train", *common]) == 0
+    assert commands.main(["simulate", *common]) == 0
+    assert commands.main(["simulate", "quadrotor", "--out", str(out)]) == 2
+    assert commands.main(["bogus"]) == 2
+    for name in ("D_F", "D_c", "D_h", "D_h_test"):
+        assert (out / "data" / f"{name}.npz").exists()
+    run = load_run(out)
+    x, u = torch.zeros(4, 3), torch.zeros(4, 2)
+    assert run.dynamics(x, u).shape == (4, 3) and run.policy(x).shape == (4, 2)
+    assert run.barrier(x, u).shape == (4,) and run.phi(x, u).shape == (4, 2)
+    assert run.dt == 0.1 and run.gain == 10.0 and run.system.name == "vehicle"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["closed_loop"]) >= {"learned (closed_form)"}
+    assert all((out / f).exists() for f in metrics["figures"])
+    assert "success" in pipeline.format_table(metrics)

@@ -1,0 +1,651 @@
+"""Tests of the sampling-based ICBF verifier (issue 3), with planted failures."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from solvers.exceptions import ProblemError
+from verification import (
+    CHECK_NAMES,
+    GridSampler,
+    ProductBox,
+    SobolSampler,
+    UniformSampler,
+    certify_cells,
+    empirical_lipschitz,
+    margin_lipschitz_bound,
+    network_gradient_lipschitz,
+    network_lipschitz,
+    read_report,
+    verify_icbf,
+)
+from verification.checks import CheckSettings, evaluate_points, run_checks
+from verification.examples import VehicleSoftMinBarrier, vehicle_example
+from verification.lipschitz import LipschitzBound, bounded_margin
+
+QUIET = dict(progress=False, lipschitz_pairs=2000, qp_crosscheck=8, figures=False)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Small batches run faster on one thread on a shared machine; restored afterwards."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+# ----------------------------------------------------------------------------- models
+
+
+def no_u_barrier(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """h = 1 − x₀², no dependence on u (p ≡ 0)."""
+    return 1.0 - x[:, 0] ** 2
+
+
+def drift(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """F = (1, 0): the state drifts right at 1 unit/s whatever u is."""
+    return torch.stack([torch.ones_like(x[:, 0]), torch.zeros_like(x[:, 0])], -1)
+
+
+def zero_phi(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    return torch.zeros_like(u)
+
+
+def ball_barrier(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """h = 1 − ‖x‖² − ‖u‖², a valid ICBF of ẋ = u, u̇ = −u + v."""
+    return 1.0 - (x * x).sum(-1) - (u * u).sum(-1)
+
+
+def single_integrator(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    return u.clone()
+
+
+def damping_phi(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    return -u
+
+
+def mlp(sizes: list[int], act: type, seed: int) -> torch.nn.Sequential:
+    torch.manual_seed(seed)
+    layers: list[torch.nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(torch.nn.Linear(sizes[i], sizes[i + 1]).double())
+        if i < len(sizes) - 2:
+            layers.append(act())
+    return torch.nn.Sequential(*layers)
+
+
+class XUNet(torch.nn.Module):
+    """A network of (x, u): concatenation, standardisation, then an MLP (affine pre-map)."""
+
+    def __init__(
+        self, n: int, m: int, out: int, act: type, seed: int, width: int = 16, scalar: bool = True
+    ) -> None:
+        super().__init__()
+        self.scalar = scalar
+        self.net = mlp([n + m, width, width, out], act, seed)
+        self.register_buffer("scale", torch.linspace(0.5, 2.0, n + m, dtype=torch.float64))
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        y = self.net(torch.cat([x, u], -1) * self.scale)
+        return y[:, 0] if self.scalar else y
+
+
+# ----------------------------------------------------------------------------- samplers
+
+
+def test_grid_sampler_covers_cell_centres_and_chunks_consistently():
+    box = ProductBox(([0.0, -1.0], [1.0, 1.0]), ([-2.0], [2.0]))
+    g = GridSampler(box, (4, 2, 3))
+    assert len(g) == 24
+    pts = np.concatenate([z for _, z in g.chunks(5)])
+    expected = np.array(
+        list(itertools.product([0.125, 0.375, 0.625, 0.875], [-0.5, 0.5], [-4 / 3, 0.0, 4 / 3]))
+    )
+    np.testing.assert_allclose(pts, expected, atol=1e-12)
+    assert g.cell_radius == pytest.approx(0.5 * math.sqrt(0.25**2 + 1.0 + (4 / 3) ** 2))
+    np.testing.assert_allclose(g.centers([23]), expected[[23]])
+
+
+def test_sobol_and_uniform_are_chunk_invariant_and_in_the_box():
+    box = ProductBox(([0.0, 0.0], [1.0, 2.0]), ([-1.0], [1.0]))
+    for cls in (SobolSampler, UniformSampler):
+        s = cls(box, 256, seed=3)
+        a = np.concatenate([z for _, z in s.chunks(256)])
+        b = np.concatenate([z for _, z in s.chunks(100)])
+        assert a.shape == (256, 3)
+        np.testing.assert_allclose(a, b)
+        assert np.all(a >= box.lo) and np.all(a <= box.hi)
+
+
+def test_bad_input_raises_problem_error():
+    with pytest.raises(ProblemError, match="x_box"):
+        ProductBox(([0.0, 1.0], [1.0, 0.0]), ([0.0], [1.0]))
+    box = ProductBox(([0.0], [1.0]), ([0.0], [1.0]))
+    with pytest.raises(ProblemError, match="resolution"):
+        GridSampler(box, (3,))
+    with pytest.raises(ProblemError, match="not both"):
+        verify_icbf(
+            no_u_barrier,
+            drift,
+            zero_phi,
+            ([0, 0], [1, 1]),
+            ([0], [1]),
+            resolution=3,
+            samples=8,
+            **QUIET,
+        )
+    with pytest.raises(ProblemError, match="v_max"):
+        CheckSettings(v_max=-1.0)
+
+    def wrong_shape(x, u):
+        return torch.zeros(x.shape[0], 2, dtype=x.dtype)
+
+    with pytest.raises(ProblemError, match="shape"):
+        verify_icbf(
+            wrong_shape, drift, zero_phi, ([0, 0], [1, 1]), ([0], [1]), resolution=3, **QUIET
+        )
+
+
+# ----------------------------------------------------------------------- planted failures
+
+
+def test_barrier_without_u_dependence_is_reported_where_q_is_positive():
+    # h = 1 − x₀², F = (1, 0), γ = 1: p ≡ 0 and q = −(−2x₀·1 + (1 − x₀²)) = 2x₀ − 1 + x₀².
+    res = (9, 3, 4)
+    box_x = ([-1.5, -1.0], [1.5, 1.0])
+    box_u = ([-1.0], [1.0])
+    report = verify_icbf(
+        no_u_barrier, drift, zero_phi, box_x, box_u, gamma=1.0, resolution=res, **QUIET
+    )
+    # Independent count on the same cell-centre grid.
+    x0 = -1.5 + (np.arange(9) + 0.5) * 3.0 / 9
+    h = 1 - x0**2
+    q = 2 * x0 - 1 + x0**2
+    bad_x0 = (h >= 0) & (q > 0)
+    expected = int(bad_x0.sum()) * 3 * 4
+    assert expected > 0
+    assert report.violations["icbf_condition"] == expected
+    assert report.violations["admissible_input"] == expected
+    assert report.applicable["icbf_condition"] == int((h >= 0).sum()) * 12
+    # Where: the worst point is the largest q among h ≥ 0 points.
+    worst = report.worst["icbf_condition"]
+    i = int(np.argmax(np.where(h >= 0, q, -np.inf)))
+    assert worst["x"][0] == pytest.approx(x0[i])
+    assert worst["margin"] == pytest.approx(-q[i])
+    cex = report.counterexamples["icbf_condition"]
+    assert len(cex["index"]) == expected
+    assert np.all(np.isin(np.round(cex["x"][:, 0], 9), np.round(x0[bad_x0], 9)))
+
+
+def test_sign_error_on_a_known_region_is_caught_with_the_right_count():
+    def safe(x, u):
+        return (x * x).sum(-1) + (u * u).sum(-1) < 1.0
+
+    def flipped(x, u):
+        h = ball_barrier(x, u)
+        return torch.where(x[:, 0] > 0.5, -h, h)
+
+    res = 8
+    box_x, box_u = ([-1.2, -1.2], [1.2, 1.2]), ([-1.2], [1.2])
+    good = verify_icbf(
+        ball_barrier,
+        single_integrator,
+        damping_phi,
+        box_x,
+        box_u,
+        resolution=res,
+        safe=safe,
+        **QUIET,
+    )
+    bad = verify_icbf(
+        flipped, single_integrator, damping_phi, box_x, box_u, resolution=res, safe=safe, **QUIET
+    )
+    c = -1.2 + (np.arange(res) + 0.5) * 2.4 / res
+    Z = np.array(list(itertools.product(c, c, c)))
+    h = 1 - (Z**2).sum(1)
+    flip = Z[:, 0] > 0.5
+    assert good.violations["label_agreement"] == 0
+    # In the flipped region every point with h ≠ 0 disagrees with its label.
+    assert bad.violations["label_agreement"] == int((flip & (h != 0)).sum()) > 0
+    assert bad.rates["label_agreement"] == pytest.approx(bad.violations["label_agreement"] / len(Z))
+
+
+def test_valid_ball_icbf_passes_every_check():
+    # ẋ = u, u̇ = −u + v: ḣ + γh with h = 1 − ‖x‖² − ‖u‖²; q = 2x·u − 2‖u‖² − γh,
+    # p = −2u. Where ‖p‖ is small, u ≈ 0 and q ≈ −γh ≤ 0 on S.
+    def safe(x, u):
+        return (x * x).sum(-1) + (u * u).sum(-1) < 1.0
+
+    report = verify_icbf(
+        ball_barrier,
+        single_integrator,
+        damping_phi,
+        ([-1.1, -1.1], [1.1, 1.1]),
+        ([-1.1], [1.1]),
+        gamma=1.0,
+        v_max=10.0,
+        resolution=10,
+        safe=safe,
+        **QUIET,
+    )
+    assert report.points_in_S > 0
+    for name in CHECK_NAMES:
+        assert report.violations[name] == 0, name
+
+
+def test_analytic_vehicle_icbf_satisfies_the_definition_and_states_the_bounded_gap():
+    ex = vehicle_example()
+    kw = dict(gamma=5.0, resolution=(7, 7, 8, 6, 6), condition_set="h", **QUIET)
+    report = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, v_max=1.0, **kw)
+    # The definition (p = 0 ⇒ q ≤ 0) and the paper's admissible-input statement hold.
+    assert report.violations["icbf_condition"] == 0
+    assert report.violations["admissible_input"] == 0
+    assert report.violations["finite_values"] == 0
+    # The bounded form fails at v_max = 1 where the obstacle rows, whose ∂h/∂δ = 0,
+    # dominate the soft-min while the heading turns towards an obstacle (DESIGN §4):
+    # a larger correction than 1 is needed there, and a large enough v_max passes.
+    assert report.violations["bounded_icbf_condition"] > 0
+    assert report.max_correction > 1.0
+    big = verify_icbf(
+        ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, v_max=1.001 * report.max_correction, **kw
+    )
+    assert big.violations["bounded_icbf_condition"] == 0
+    assert big.violations["qp_feasibility"] == 0
+
+
+def test_vehicle_torch_barrier_matches_the_numpy_rows():
+    ex = vehicle_example()
+    barrier = ex.vehicle.analytic_barrier(alpha=5.0)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(ex.x_box[0], ex.x_box[1], size=(50, 3))
+    u = rng.uniform(ex.u_box[0], ex.u_box[1], size=(50, 2))
+    rows = VehicleSoftMinBarrier(ex.vehicle, 5.0, 20.0).rows(torch.as_tensor(x), torch.as_tensor(u))
+    np.testing.assert_allclose(rows.numpy(), barrier.values(x, u), rtol=1e-12, atol=1e-12)
+    f = ex.F(torch.as_tensor(x), torch.as_tensor(u)).numpy()
+    np.testing.assert_allclose(f, ex.vehicle.dynamics(x, u), rtol=1e-12)
+
+
+# --------------------------------------------------------------- vectorized against a loop
+
+
+def test_vectorized_checks_equal_a_plain_python_loop():
+    ex = vehicle_example()
+    settings = CheckSettings(
+        gamma=5.0,
+        v_max=1.0,
+        p_tol=1e-6,
+        u_lb=[-0.5, -0.5],
+        u_ub=[0.5, 0.5],
+        dt=0.1,
+        condition_set="union",
+    )
+    box = ProductBox(ex.x_box, ex.u_box)
+    z = np.concatenate([z for _, z in GridSampler(box, 4).chunks(1 << 12)])
+    zt = torch.as_tensor(z)
+    batch = evaluate_points(ex.h, ex.F, ex.phi, *box.split(zt), 5.0, ex.safe, need_phi=True)
+    out = run_checks(batch, settings)
+    bounds = settings.bounds(2)
+    for k in range(len(z)):
+        x1 = zt[k : k + 1, :3].clone().requires_grad_(True)
+        u1 = zt[k : k + 1, 3:].clone().requires_grad_(True)
+        h = ex.h(x1, u1)
+        gx, gu = torch.autograd.grad(h.sum(), (x1, u1))
+        f = ex.F(x1.detach(), u1.detach())[0].numpy()
+        phi = ex.phi(x1.detach(), u1.detach())[0].numpy()
+        h, gx, gu = float(h.detach()), gx[0].numpy(), gu[0].numpy()
+        p = gu
+        q = -(gx @ f + gu @ phi + 5.0 * h)
+        safe = bool(ex.safe(x1.detach(), u1.detach())[0])
+        in_S = h >= 0 or safe
+        pn = math.sqrt(float(p @ p))
+        label_bad = (h <= 0) if safe else (h > 0)
+        icbf_bad = in_S and pn <= 1e-6 and q > 0
+        bounded_bad = in_S and (q > 1.0 * pn)
+        u = z[k, 3:]
+        lo = np.maximum(bounds["v_lb"], (bounds["u_lb"] - u) / 0.1 - phi)
+        hi = np.minimum(bounds["v_ub"], (bounds["u_ub"] - u) / 0.1 - phi)
+        best = sum(max(p[j] * lo[j], p[j] * hi[j]) for j in range(2))
+        qp_bad = in_S and (bool(np.any(lo > hi)) or best < q)
+        assert bool(out["label_agreement"].violated[k]) == label_bad, k
+        assert bool(out["icbf_condition"].violated[k]) == icbf_bad, k
+        assert bool(out["bounded_icbf_condition"].violated[k]) == bounded_bad, k
+        assert bool(out["qp_feasibility"].violated[k]) == qp_bad, k
+        assert float(out["bounded_icbf_condition"].margin[k]) == pytest.approx(pn - q, abs=1e-9)
+    # The grid exercises both outcomes of the checks compared above.
+    for name in ("label_agreement", "qp_feasibility"):
+        assert 0 < int(out[name].violated.sum()) < len(z), name
+
+
+def test_qp_feasibility_agrees_with_the_solvers_package():
+    ex = vehicle_example()
+    report = verify_icbf(
+        ex.h,
+        ex.F,
+        ex.phi,
+        ex.x_box,
+        ex.u_box,
+        gamma=5.0,
+        v_max=1.0,
+        resolution=5,
+        u_lb=[-0.5, -0.5],
+        u_ub=[0.5, 0.5],
+        dt=0.1,
+        progress=False,
+        lipschitz_pairs=500,
+        qp_crosscheck=40,
+        figures=False,
+    )
+    qp = report.qp_crosscheck
+    assert qp["checked"] >= 30
+    assert qp["agreed"] == qp["checked"], qp["disagreements"]
+
+
+# ------------------------------------------------------------------------------ Lipschitz
+
+
+@pytest.mark.parametrize("act", [torch.nn.ReLU, torch.nn.Tanh, torch.nn.Softplus])
+def test_weight_norm_bound_is_never_below_finite_difference_slopes(act):
+    net = XUNet(2, 1, 1, act, seed=1)
+    bound = network_lipschitz(net, 2, 1)
+    lo, hi = np.array([-2.0, -2.0, -1.0]), np.array([2.0, 2.0, 1.0])
+
+    def f(z):
+        with torch.no_grad():
+            return net(z[:, :2], z[:, 2:])
+
+    emp = empirical_lipschitz(f, lo, hi, pairs=20000, seed=4)
+    assert 0 < emp.value <= bound.value
+    if act is torch.nn.ReLU:
+        assert not network_gradient_lipschitz(net, 2, 1).finite
+
+
+def test_margin_bound_is_never_below_finite_difference_slopes():
+    h = XUNet(2, 1, 1, torch.nn.Tanh, seed=2)
+    F = XUNet(2, 1, 2, torch.nn.Tanh, seed=3, scalar=False)
+    phi = XUNet(2, 1, 1, torch.nn.Softplus, seed=5, scalar=False)
+    lo, hi = np.array([-1.0, -1.0, -0.5]), np.array([1.0, 1.0, 0.5])
+    bound = margin_lipschitz_bound(h, F, phi, lo, hi, n=2, gamma=2.0, v_max=1.5)
+    assert bound.finite and bound.method == "weight-norm"
+
+    def g(z):
+        return bounded_margin(h, F, phi, z[:, :2], z[:, 2:], 2.0, 1.5)
+
+    emp = empirical_lipschitz(g, lo, hi, pairs=20000, seed=7)
+    assert 0 < emp.value <= bound.value
+    grad_bound = network_gradient_lipschitz(h, 2, 1)
+    assert grad_bound.finite
+
+
+def test_layered_network_rejects_a_skip_connection():
+    class Skip(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a = torch.nn.Linear(2, 2).double()
+            self.act = torch.nn.Tanh()
+            self.b = torch.nn.Linear(2, 1).double()
+
+        def forward(self, x, u):
+            z = torch.cat([x, u], -1)
+            return self.b(self.act(self.a(z)) + z)[:, 0]
+
+    with pytest.raises(ProblemError, match="replaying"):
+        network_lipschitz(Skip(), 1, 1)
+
+
+def test_certified_cells_are_those_with_margin_above_l_times_r():
+    margin = np.array([0.5, 0.05, 2.0, -1.0, 3.0])
+    in_S = np.array([True, True, True, True, False])
+    lip = LipschitzBound(2.0, "m", "weight-norm", "test")
+    cert = certify_cells(margin, in_S, lip, cell_radius=0.1, quantity="m")
+    assert cert.cells_in_S == 4 and cert.certified == 2 and cert.fraction == 0.5
+    assert cert.uncertified_index.tolist() == [3, 1]  # worst first
+    assert cert.certified_mask.tolist() == [True, False, True, False, False]
+
+
+def test_grid_certificate_is_sound_on_a_smooth_network():
+    # With the weight-norm bound, a certified cell must have a positive margin at random
+    # points inside it (a sampled check of the certificate's claim).
+    h = XUNet(1, 1, 1, torch.nn.Tanh, seed=11, width=8)
+    with torch.no_grad():
+        h.net[-1].bias += 3.0
+
+    def F(x, u):
+        return u.clone()
+
+    report = verify_icbf(
+        h,
+        F,
+        damping_phi,
+        ([-1.0], [1.0]),
+        ([-1.0], [1.0]),
+        gamma=1.0,
+        v_max=1.0,
+        resolution=60,
+        F_lipschitz=1.0,
+        phi_lipschitz=1.0,
+        **QUIET,
+    )
+    cert = report.certificates["bounded_icbf_margin"]
+    assert cert.lipschitz.finite and cert.certified > 0
+    g = GridSampler(ProductBox(([-1.0], [1.0]), ([-1.0], [1.0])), 60)
+    idx = np.flatnonzero(cert.certified_mask)
+    rng = np.random.default_rng(0)
+    centres = g.centers(idx)
+    pts = centres + rng.uniform(-0.5, 0.5, size=centres.shape) * g.spacing
+    zt = torch.as_tensor(pts)
+    margin = bounded_margin(h, F, damping_phi, zt[:, :1], zt[:, 1:], 1.0, 1.0)
+    assert bool((margin > 0).all())
+
+
+# -------------------------------------------------------------------------------- reports
+
+
+def test_report_json_round_trips_and_html_has_the_figures(tmp_path):
+    ex = vehicle_example()
+    report = verify_icbf(
+        ex.h,
+        ex.F,
+        ex.phi,
+        ex.x_box,
+        ex.u_box,
+        gamma=5.0,
+        v_max=1.0,
+        resolution=6,
+        safe=ex.safe,
+        progress=False,
+        lipschitz_pairs=1000,
+        qp_crosscheck=4,
+        command=["safefilter", "verify", "test"],
+    )
+    paths = report.write(tmp_path / "out")
+    loaded = read_report(tmp_path / "out")
+    assert loaded == json.loads(json.dumps(report.to_json()))
+    assert loaded["points_checked"] == 6**5
+    assert loaded["violations"] == report.violations
+    assert loaded["command"] == ["safefilter", "verify", "test"]
+    assert loaded["version"]
+    assert set(loaded["violations"]) == set(CHECK_NAMES)
+    html = paths["html"].read_text()
+    for fig in ("plane_x", "plane_u", "histograms", "certified"):
+        assert f'alt="{fig}" src="data:image/png;base64,' in html
+    assert "http://" not in html and "https://" not in html  # self-contained
+    npz = np.load(paths["npz"])
+    assert npz["bounded_icbf_condition.x"].shape[1] == 3
+    assert not list((tmp_path / "out").glob(".*.tmp"))  # atomic writes leave no temp file
+
+
+# ------------------------------------------------------------ counterexamples and the CLI
+
+
+class _TinyBarrier(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = mlp([2, 32, 32, 1], torch.nn.Tanh, seed=0)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([x, u], -1))[:, 0]
+
+
+def test_counterexample_loop_reduces_grid_violations_and_keeps_the_original():
+    from learning.counterexamples import counterexample_loop
+
+    def F(x, u):
+        return u.clone()
+
+    def phi(x, u):
+        return 1.0 - 2.0 * u
+
+    def labels(x, u):
+        return ((x[:, 0].abs() < 1) & (u[:, 0].abs() < 0.5)).numpy()
+
+    rng = np.random.default_rng(0)
+    X, U = rng.uniform(-1.5, 1.5, (3000, 1)), rng.uniform(-0.8, 0.8, (3000, 1))
+    S = labels(torch.as_tensor(X), torch.as_tensor(U))
+    h = _TinyBarrier()
+    opt = torch.optim.Adam(h.parameters(), 1e-2)
+    xt, ut, st = torch.as_tensor(X), torch.as_tensor(U), torch.as_tensor(S)
+    for _ in range(300):  # labels only: the ICBF condition is never taught
+        v = h(xt, ut)
+        loss = (torch.relu(0.05 - v) * st).mean() + (torch.relu(v + 0.05) * ~st).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    before = [p.detach().clone() for p in h.parameters()]
+    res = counterexample_loop(
+        h,
+        F,
+        phi,
+        ([-1.5], [1.5]),
+        ([-0.8], [0.8]),
+        labels,
+        (X, U, S),
+        gamma=1.0,
+        v_max=1.0,
+        rounds=3,
+        steps=200,
+        lr=2e-3,
+        verifier=lambda hh: verify_icbf(
+            hh,
+            F,
+            phi,
+            ([-1.5], [1.5]),
+            ([-0.8], [0.8]),
+            gamma=1.0,
+            v_max=1.0,
+            safe=labels,
+            resolution=60,
+            lipschitz_pairs=200,
+            progress=False,
+            figures=False,
+            qp_crosscheck=0,
+        ),
+    )
+    first, best = res.history[0]["violations"], res.final.violations
+    assert first["bounded_icbf_condition"] > 20
+    assert best["bounded_icbf_condition"] < 0.8 * first["bounded_icbf_condition"]
+    # keep_best: the returned barrier is the best round's, and verifies as reported.
+    scores = [
+        r["violations"]["icbf_condition"] + r["violations"]["bounded_icbf_condition"]
+        for r in res.history
+    ]
+    assert scores[res.best_round] == min(scores)
+    again = verify_icbf(
+        res.barrier,
+        F,
+        phi,
+        ([-1.5], [1.5]),
+        ([-0.8], [0.8]),
+        gamma=1.0,
+        v_max=1.0,
+        resolution=60,
+        safe=labels,
+        **QUIET,
+    )
+    assert again.violations == best
+    assert (
+        res.residual()["bounded_icbf_condition"] == res.final.violations["bounded_icbf_condition"]
+    )
+    assert res.converged == all(v == 0 for v in res.residual().values())
+    assert [r["round"] for r in res.history] == list(range(len(res.history)))
+    assert all(torch.equal(a, b) for a, b in zip(before, h.parameters()))
+
+
+def _fake_run(tmp_path, name="vehicle"):
+    """A run folder with random networks (plumbing only) and a small D_h."""
+    from learning.checkpoints import save_network, write_run_config
+    from learning.data import angle_indices, atomic_savez, make_system, system_spec
+    from learning.networks import BarrierNet, DynamicsNet, PolicyNet
+
+    torch.manual_seed(0)
+    system = make_system(name, seed=0)
+    n, m, ang = system.state_dim, system.input_dim, angle_indices(system)
+    run = tmp_path / "run"
+    kw = dict(hidden=(16, 16), angle_indices=ang)
+    save_network(DynamicsNet(n, m, **kw), run / "models" / "dynamics")
+    save_network(PolicyNet(n, m, **kw), run / "models" / "policy")
+    save_network(BarrierNet(n, m, **kw), run / "models" / "barrier")
+    write_run_config(
+        run, {"system": system_spec(system), "dt": 0.1, "gamma": 1.0, "gain": 10.0, "seed": 0}
+    )
+    rng = np.random.default_rng(0)
+    x = system.state_box().sample(500, rng)
+    u = system.input_set.bounding_box().padded(0.2).sample(500, rng)
+    safe = system.obstacles.outside(system.position(x)) & system.input_set.contains(u)
+    atomic_savez(run / "data" / "D_h.npz", states=x, inputs=u, safe=safe)
+    return run
+
+
+def test_verify_command_writes_reports_and_refines(tmp_path, capsys):
+    from safefilter.commands.verify import main
+
+    run = _fake_run(tmp_path)
+    out = tmp_path / "out"
+    rc = main(
+        [
+            str(run),
+            "--resolution",
+            "4",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--lipschitz-pairs",
+            "500",
+            "--refine",
+            "1",
+            "--refine-steps",
+            "5",
+        ]
+    )
+    assert rc == 0
+    rep = read_report(out)
+    assert rep["points_checked"] == 4**5
+    assert rep["settings"]["labels"] is True and rep["settings"]["dt"] == 0.1
+    assert rep["command"][:3] == ["safefilter", "verify", str(run)]
+    assert (out / "report.html").exists()
+    ref = json.loads((out / "refined" / "refinement.json").read_text())
+    assert len(ref["history"]) >= 1
+    assert (out / "refined" / "barrier.pt").exists()
+    assert "icbf_condition" in capsys.readouterr().out
+    assert main([str(tmp_path / "missing")]) == 2
+
+
+def test_threads_setting_is_restored_and_chunking_does_not_change_the_report():
+    ex = vehicle_example()
+    kw = dict(gamma=5.0, v_max=1.0, resolution=(7, 7, 8, 6, 6), safe=ex.safe, **QUIET)
+    one = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, chunk_size=65536, **kw)
+    before = torch.get_num_threads()
+    many = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, chunk_size=301, threads=2, **kw)
+    assert torch.get_num_threads() == before
+    assert one.violations == many.violations and one.worst == many.worst
+    assert one.violations["bounded_icbf_condition"] > 0
+    np.testing.assert_array_equal(
+        one.counterexamples["bounded_icbf_condition"]["index"],
+        many.counterexamples["bounded_icbf_condition"]["index"],
+    )
