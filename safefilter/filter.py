@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from solvers import ICBFProblem, ICBFSolution, Status, get_backend
+from solvers import ICBFProblem, ICBFSolution, Status, default_solver, get_backend
 from solvers import solve as solve_qp
 from solvers._validate import as_bound_array
 from solvers.closed_form import P_NORM_EPS
@@ -86,7 +86,8 @@ class ICBFFilter:
         Extended class-K∞ γ; a float γ₀ means ``γ(h) = γ₀ h`` (1/s).
     mode : {"qp", "closed_form"}
     solver : str or None
-        QP back-end (``solvers.available_solvers()``); None is the default.
+        QP back-end (``solvers.available_solvers()``); None is ``solvers.default_solver()``
+        (daqp_direct where installed).
     input_update : {"integral", "paper"}
     v_lb, v_ub, u_lb, u_ub : (m,) arrays or None
         Rate bounds on v and bounds on the next input (QP mode only).
@@ -145,7 +146,7 @@ class ICBFFilter:
         if input_update == "paper" and not hasattr(law, "policy"):
             raise ProblemError("input_update='paper' needs a law with a .policy (a TrackingLaw)")
         if mode == "qp":
-            get_backend(solver if solver is not None else "osqp_direct")  # fail early
+            get_backend(solver if solver is not None else default_solver())  # fail early
         self.dynamics = dynamics
         self.barrier = barrier
         self.law = law

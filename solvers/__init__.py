@@ -18,7 +18,14 @@ from .exceptions import (
 )
 from .fallback import fallback_v, hard_feasible
 from .problem import ICBFProblem, QPMatrices
-from .registry import DEFAULT_SOLVER, available_solvers, get_backend, register, solve
+from .registry import (
+    DEFAULT_SOLVER,
+    available_solvers,
+    default_solver,
+    get_backend,
+    register,
+    solve,
+)
 from .solution import ICBFSolution, Status
 
 __all__ = [
@@ -35,6 +42,7 @@ __all__ = [
     "available_solvers",
     "closed_form",
     "closed_form_slack",
+    "default_solver",
     "fallback_v",
     "get_backend",
     "hard_feasible",

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .fallback import fallback_v, hard_feasible
+from .fallback import fallback_v, hard_feasible, null_rows
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
 
@@ -47,6 +47,15 @@ def finalize(
     if w is None or problem.bounds_empty:
         status = Status.SOLVER_FAILED if hard_feasible(problem) else Status.INFEASIBLE
         return _fallback(problem, status, solver, solve_time, iterations, message)
+    if _has_null_hard_row(problem):
+        return _fallback(
+            problem,
+            Status.INFEASIBLE,
+            solver,
+            solve_time,
+            iterations,
+            "a hard row has ‖p_i‖² ≤ P_NORM_EPS and q_i > 0: no v satisfies it",
+        )
     v = np.minimum(np.maximum(w[:m], problem.lower), problem.upper)
     residual = (problem.p @ v - problem.q).tolist()
     q_list = problem.q.tolist()
@@ -90,6 +99,10 @@ def finalize(
         message,
         iterations,
     )
+
+
+def _has_null_hard_row(problem: ICBFProblem) -> bool:
+    return bool(np.any(null_rows(problem.p, problem.q) & ~problem.soft))
 
 
 def _bound_active(problem: ICBFProblem, v: np.ndarray) -> np.ndarray:

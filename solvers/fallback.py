@@ -18,7 +18,20 @@ import numpy as np
 from .closed_form import P_NORM_EPS
 from .problem import ICBFProblem
 
-__all__ = ["fallback_v", "hard_feasible"]
+__all__ = ["fallback_v", "hard_feasible", "null_rows", "NULL_ROW_Q_TOL"]
+
+NULL_ROW_Q_TOL = 1e-6
+"""q_i (scaled by 1 + |q_i|) above which a row with ‖p_i‖² ≤ P_NORM_EPS is unsatisfiable."""
+
+
+def null_rows(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Rows (k,) with ‖p_i‖² ≤ P_NORM_EPS and q_i > 0 beyond tolerance: no usable v.
+
+    Such a row is satisfiable only by a v of norm ~q/‖p‖, which no actuator
+    delivers; every back-end and the closed form treat it as infeasible.
+    """
+    pp = np.einsum("ij,ij->i", p, p)
+    return (pp <= P_NORM_EPS) & (q > NULL_ROW_Q_TOL * (1.0 + np.abs(q)))
 
 
 def fallback_v(problem: ICBFProblem) -> np.ndarray:
@@ -52,8 +65,10 @@ def hard_feasible(problem: ICBFProblem) -> bool:
     if not np.any(hard):
         return True
     p, q = problem.p[hard], problem.q[hard]
+    if np.any(null_rows(p, q)):
+        return False  # a null row with q > 0 (the closed form's convention)
     if not problem.has_bounds and p.shape[0] == 1:
-        return bool(q[0] <= 0 or float(p[0] @ p[0]) > P_NORM_EPS)
+        return True
     from scipy.optimize import linprog
 
     bounds = [

@@ -13,15 +13,28 @@ from .exceptions import SolverNotFoundError
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
 
-__all__ = ["Backend", "register", "available_solvers", "get_backend", "solve", "DEFAULT_SOLVER"]
+__all__ = [
+    "Backend",
+    "register",
+    "available_solvers",
+    "default_solver",
+    "get_backend",
+    "solve",
+    "DEFAULT_SOLVER",
+]
 
-DEFAULT_SOLVER = "osqp_direct"
-"""The filter's default QP back-end (chosen by the solver study; see README)."""
+DEFAULT_SOLVER = "daqp_direct"
+"""The filter's default QP back-end, chosen by the solver study (docs/solver_study.md):
+exact, stateless, the most robust on the hard set, and fastest called directly.
+Where daqp is not installed, ``default_solver()`` falls back to ``osqp_direct``."""
+
+_DEFAULT_ORDER = (DEFAULT_SOLVER, "osqp_direct", "quadprog", "clarabel")
 
 # Every name a back-end may have, with the extra that installs it.
 KNOWN_SOLVERS: dict[str, str] = {
     "closed_form": "(built in)",
     "osqp_direct": "qp",
+    "daqp_direct": "qp",
     "cvxpy": "qp",
     "osqp": "qp",
     "daqp": "qp",
@@ -96,6 +109,15 @@ def get_backend(name: str) -> Backend:
         raise SolverNotFoundError(f"solver {name!r} is not installed: {hint}") from None
 
 
+def default_solver() -> str:
+    """The first installed of DEFAULT_SOLVER, osqp_direct, quadprog, clarabel."""
+    names = available_solvers()
+    for name in _DEFAULT_ORDER:
+        if name in names:
+            return name
+    return "closed_form"
+
+
 def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> ICBFSolution:
     """Solve the filter QP with the named back-end (default ``DEFAULT_SOLVER``).
 
@@ -103,7 +125,7 @@ def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> IC
     solved with every row hard; only if that is infeasible is the penalised
     QP solved, so the returned slack is nonzero only when it has to be.
     """
-    backend = get_backend(DEFAULT_SOLVER if solver is None else solver)
+    backend = get_backend(default_solver() if solver is None else solver)
     if problem.bounds_empty:
         # Rate and next-input bounds leave no v: nothing to solve (and OSQP would
         # reject l > u, keep its old data and print an error).

@@ -6,6 +6,7 @@ import importlib
 
 _MODULES = (
     "closed_form_",
+    "daqp_direct_",
     "osqp_direct_",
     "cvxpy_",
     "osqp_",

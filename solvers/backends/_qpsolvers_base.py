@@ -30,15 +30,20 @@ class QpsolversBackend:
         Tight-tolerance keyword arguments passed to the solver.
     sparse : bool
         Default matrix format (the study also runs the other one).
+    dense_only : bool
+        The solver takes dense matrices only (quadprog): ``sparse=True`` is ignored.
     """
 
-    def __init__(self, name: str, settings: dict[str, Any], sparse: bool) -> None:
+    def __init__(
+        self, name: str, settings: dict[str, Any], sparse: bool, dense_only: bool = False
+    ) -> None:
         self.name = name
         self.settings = dict(settings)
         self.sparse = sparse
+        self.dense_only = dense_only
 
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
-        sparse = bool(options.pop("sparse", self.sparse))
+        sparse = bool(options.pop("sparse", self.sparse)) and not self.dense_only
         settings = {**self.settings, **options}
         mats = problem.matrices()
         # qpsolvers passes ±inf through to every solver it drives; omit an all-infinite box.
@@ -61,7 +66,9 @@ class QpsolversBackend:
         return finalize(problem, w, self.name, elapsed, message=message)
 
 
-def register_qpsolvers(name: str, settings: dict[str, Any], sparse: bool) -> None:
+def register_qpsolvers(
+    name: str, settings: dict[str, Any], sparse: bool, dense_only: bool = False
+) -> None:
     """Register ``name`` if qpsolvers can drive it here."""
     if name in qpsolvers.available_solvers:
-        register(QpsolversBackend(name, settings, sparse))
+        register(QpsolversBackend(name, settings, sparse, dense_only))

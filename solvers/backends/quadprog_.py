@@ -11,4 +11,4 @@ from ._qpsolvers_base import register_qpsolvers
 
 SETTINGS: dict = {}
 
-register_qpsolvers("quadprog", SETTINGS, sparse=False)
+register_qpsolvers("quadprog", SETTINGS, sparse=False, dense_only=True)
