@@ -24,7 +24,14 @@ from solvers.exceptions import ProblemError
 
 from .checkpoints import LearnedRun
 
-__all__ = ["filter_from_modules", "filter_from_run", "check_modules"]
+__all__ = [
+    "BARRIERS",
+    "STRUCTURED_GAMMA",
+    "check_modules",
+    "filter_from_modules",
+    "filter_from_run",
+    "run_barrier",
+]
 
 
 def check_modules(
@@ -106,15 +113,38 @@ def filter_from_modules(
     )
 
 
+BARRIERS = ("network", "structured")
+
+STRUCTURED_GAMMA = 5.0
+"""γ₀ for the structured barrier (α = 5; DESIGN §4: γ₀ ≥ α, else the state creeps in)."""
+
+
+def run_barrier(run: LearnedRun, barrier: str = "network") -> Any:
+    """The run's barrier module: the neural h_θ (``"network"``, the paper's) or the
+    ICBF built from the geometry and F_θ (``"structured"``, learning.shaping)."""
+    if barrier == "network":
+        return run.barrier
+    if barrier == "structured":
+        from .shaping import StructuredBarrier
+
+        return StructuredBarrier(run.dynamics, run.system).requires_grad_(False)
+    raise ProblemError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
+
+
 def filter_from_run(
-    run: LearnedRun, mode: str = "closed_form", **filter_options: Any
+    run: LearnedRun, mode: str = "closed_form", barrier: str = "network", **filter_options: Any
 ) -> ICBFFilter:
-    """The learned filter of a ``LearnedRun`` (its dt, γ and K unless overridden)."""
-    options = {"dt": run.dt, "gamma": run.gamma, "gain": run.gain, **filter_options}
+    """The learned filter of a ``LearnedRun`` (its dt, γ and K unless overridden).
+
+    ``barrier="structured"`` uses ``learning.shaping.StructuredBarrier`` on F_θ
+    (γ₀ = STRUCTURED_GAMMA unless overridden) instead of the neural h_θ.
+    """
+    gamma = STRUCTURED_GAMMA if barrier == "structured" else run.gamma
+    options = {"dt": run.dt, "gamma": gamma, "gain": run.gain, **filter_options}
     return filter_from_modules(
         run.dynamics,
         run.policy,
-        run.barrier,
+        run_barrier(run, barrier),
         mode=mode,
         state_dim=run.system.state_dim,
         input_dim=run.system.input_dim,

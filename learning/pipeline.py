@@ -149,6 +149,11 @@ def _oracle(system: Any, policy: Any, preset: Preset) -> ICBFFilter:
     )
 
 
+def _structured_applies(system: Any) -> bool:
+    """The structured barrier needs ∂ṗ/∂u ≠ 0 (relative degree 1): the vehicle."""
+    return system.name == "vehicle"
+
+
 def evaluate_controllers(
     run: LearnedRun, preset: Preset, seed: int, progress: bool = True
 ) -> tuple[dict[str, Any], dict[str, list[Any]]]:
@@ -161,6 +166,10 @@ def evaluate_controllers(
         f"learned ({mode})": (lambda mode=mode: filter_from_run(run, mode=mode))
         for mode in ev.modes
     }
+    if _structured_applies(system):
+        makers["learned, structured h on F_θ (closed_form)"] = lambda: filter_from_run(
+            run, mode="closed_form", barrier="structured"
+        )
     pi = TorchPolicy(run.policy)
     makers["oracle (true F, analytic h, π_θ)"] = lambda: _oracle(system, pi, preset)
     try:

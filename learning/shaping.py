@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["structured_target"]
+__all__ = ["structured_target", "StructuredBarrier"]
 
 
 def structured_target(
@@ -53,3 +53,52 @@ def structured_target(
         return -torch.logsumexp(-beta * rows, dim=1) / beta
 
     return target
+
+
+class StructuredBarrier(torch.nn.Module):
+    """An ICBF built from the known geometry and the *learned* dynamics F_θ::
+
+        h(x, u) = softmin_β( 2(p − c_i)·ṗ_θ(x,u) + α(‖p − c_i‖² − (r_i + inflate)²),
+                             (r_U − input_margin)² − ‖u − c_U‖² )
+
+    A torch module ``h(x (N,n), u (N,m)) -> (N,)``, h ≥ 0 safe, that plugs into
+    ``TorchBarrier`` and the verifier like the neural h_θ. It needs position
+    derivatives that depend on u (relative degree 1, as for the vehicle).
+    Measured on the vehicle's paper run (100 starts, π_θ, F_θ, γ₀ = α = 5):
+    0 collisions, where the paper's neural h_θ collided (see README).
+    """
+
+    def __init__(
+        self,
+        dynamics: torch.nn.Module,
+        system: Any,
+        alpha: float = 5.0,
+        beta: float = 15.0,
+        inflate: float = 0.0,
+        input_margin: float = 0.01,
+    ) -> None:
+        super().__init__()
+        self.dynamics = dynamics
+        self.alpha, self.beta = float(alpha), float(beta)
+        index = np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)
+        self.register_buffer("index", torch.as_tensor(index))
+        self.register_buffer(
+            "centers", torch.as_tensor(system.obstacles.centers, dtype=torch.float32)
+        )
+        self.register_buffer(
+            "radii", torch.as_tensor(system.obstacles.radii + inflate, dtype=torch.float32)
+        )
+        ball = system.input_set
+        self.register_buffer("u_center", torch.as_tensor(ball.center, dtype=torch.float32))
+        self.r_u = float(ball.radius) - float(input_margin)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        f = self.dynamics(x, u)
+        p, pdot = x[:, self.index], f[:, self.index]
+        d = p[:, None, :] - self.centers.to(x)
+        h_obs = 2.0 * (d * pdot[:, None, :]).sum(-1) + self.alpha * (
+            (d * d).sum(-1) - self.radii.to(x) ** 2
+        )
+        h_u = self.r_u**2 - ((u - self.u_center.to(u)) ** 2).sum(-1)
+        rows = torch.cat([h_obs, h_u[:, None]], dim=1)
+        return -torch.logsumexp(-self.beta * rows, dim=1) / self.beta

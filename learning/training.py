@@ -34,13 +34,13 @@ from torch import nn
 
 from solvers.exceptions import ProblemError
 
-from .shaping import structured_target
 from .checkpoints import load_network, save_network
 from .data import angle_indices, atomic_write_json, load_dataset, rng_for
 from .losses import barrier_loss, one_step_loss, rk4_torch
 from .networks import BarrierNet, DynamicsNet, PolicyNet
 from .phi import LearnedPhi
 from .presets import Preset, TrainSettings, get_preset
+from .shaping import structured_target
 
 __all__ = [
     "select_device",

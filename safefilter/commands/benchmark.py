@@ -8,10 +8,13 @@ so an interrupted run resumes. Methods (``--methods``, default all available):
 - ``oracle`` / ``oracle+sup``: ICBF filter, true model, analytic barrier,
   the system's go-to-goal nominal (QP, OSQP direct); ``+sup`` adds the
   deadlock supervisor (``safefilter.supervisor``);
-- ``learned-cf``, ``learned-qp``, ``learned-qp-daqp``, ``learned-paper`` (and
-  ``+sup`` each): the learned filter from ``--run`` (closed form; QP with
-  OSQP direct; QP with the fastest other back-end; the paper's literal
-  input update);
+- ``learned-cf``, ``learned-qp``, ``learned-qp-osqp``, ``learned-paper`` (and
+  ``+sup`` each): the learned filter (the paper's neural h_θ) from ``--run``
+  (closed form; QP with the default back-end, daqp_direct; QP with OSQP
+  direct; the paper's literal input update);
+- ``learned-struct-cf``, ``learned-struct-qp`` (and ``+sup``): the same with
+  the structured barrier built from the geometry and F_θ
+  (``learning.shaping.StructuredBarrier``, γ₀ = 5);
 - ``nmpc``: CasADi NMPC with obstacle and input-set constraints (baseline);
 - ``orca-mapf``, ``cadrl``: the baselines of ``safefilter.baselines``.
 """
@@ -36,7 +39,14 @@ from ..systems.registry import make_system
 
 __all__ = ["main", "ALL_METHODS", "build"]
 
-FILTER_VARIANTS = ("learned-cf", "learned-qp", "learned-qp-daqp", "learned-paper")
+FILTER_VARIANTS = (
+    "learned-cf",
+    "learned-qp",
+    "learned-qp-osqp",
+    "learned-paper",
+    "learned-struct-cf",
+    "learned-struct-qp",
+)
 ALL_METHODS = (
     "oracle",
     "oracle+sup",
@@ -46,7 +56,13 @@ ALL_METHODS = (
     "orca-mapf",
     "cadrl",
 )
-PAPER_NAMES = {"nmpc": "NMPC", "orca-mapf": "ORCA-MAPF", "cadrl": "CADRL", "learned-cf": "Ours"}
+PAPER_NAMES = {
+    "nmpc": "NMPC",
+    "orca-mapf": "ORCA-MAPF",
+    "cadrl": "CADRL",
+    "learned-cf": "Ours",
+    "learned-struct-cf": "Ours",
+}
 ORACLE_SETTINGS = {"vehicle": dict(alpha=5.0, gamma=5.0)}
 """DESIGN §4's prototype: α = 5 and γ₀ = 5 (γ₀ ≥ α, else the state creeps inside)."""
 
@@ -104,6 +120,8 @@ def build(
     if base in FILTER_VARIANTS:
         if run_dir is None:
             raise SystemExit(f"method {method!r} needs --run RUN_DIR (a trained run folder)")
+        from learning.learned_filter import STRUCTURED_GAMMA, run_barrier
+
         from ..torch_models import TorchBarrier, TorchDynamics, TorchPolicy
 
         run = _load(run_dir)
@@ -112,16 +130,18 @@ def build(
         pol: Any = TorchPolicy(run.policy)
         if sup:
             pol = GoalSwitchingPolicy(pol, goal=system.goal, position_index=_position_index(system))
-        opts: dict[str, Any] = dict(dt=run.dt, gamma=run.gamma)
-        if base == "learned-cf":
+        structured = base.startswith("learned-struct")
+        barrier = run_barrier(run, "structured" if structured else "network")
+        opts: dict[str, Any] = dict(dt=run.dt, gamma=STRUCTURED_GAMMA if structured else run.gamma)
+        if base in ("learned-cf", "learned-struct-cf"):
             opts["mode"] = "closed_form"
-        elif base == "learned-qp":
+        elif base in ("learned-qp", "learned-struct-qp"):
+            opts.update(mode="qp")
+        elif base == "learned-qp-osqp":
             opts.update(mode="qp", solver="osqp_direct")
-        elif base == "learned-qp-daqp":
-            opts.update(mode="qp", solver="daqp")
         else:
             opts.update(mode="closed_form", input_update="paper")
-        filt = ICBFFilter(dyn, TorchBarrier(run.barrier), TrackingLaw(pol, dyn, run.gain), **opts)
+        filt = ICBFFilter(dyn, TorchBarrier(barrier), TrackingLaw(pol, dyn, run.gain), **opts)
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
     if base == "nmpc":
         from ..nmpc import NMPC
@@ -134,7 +154,9 @@ def build(
     raise SystemExit(f"unknown method {method!r}; choose from {', '.join(ALL_METHODS)}")
 
 
-def _available(methods: list[str], run_dir: str | None) -> tuple[list[str], list[str]]:
+def _available(
+    methods: list[str], run_dir: str | None, system_name: str = "vehicle"
+) -> tuple[list[str], list[str]]:
     from ..baselines import available_baselines
 
     have = set(available_baselines())
@@ -143,6 +165,8 @@ def _available(methods: list[str], run_dir: str | None) -> tuple[list[str], list
         base = m.removesuffix("+sup")
         if base in FILTER_VARIANTS and (run_dir is None or not Path(run_dir, "models").exists()):
             skipped.append(f"{m}: no trained run at {run_dir} (run `safefilter train` first)")
+        elif base.startswith("learned-struct") and system_name != "vehicle":
+            skipped.append(f"{m}: the structured barrier needs relative degree 1 (vehicle only)")
         elif base in ("orca-mapf", "cadrl") and base.replace("-", "_") not in have:
             skipped.append(f"{m}: its package is missing (pip install 'safefilter[baselines]')")
         else:
@@ -183,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     dt = 0.1
     system = make_system(args.system, obstacles=args.obstacles, seed=args.seed)
     starts = system.sample_initial_states(args.starts, np.random.default_rng([args.seed, 0xBE7C]))
-    methods, skipped = _available(args.methods, run_dir)
+    methods, skipped = _available(args.methods, run_dir, args.system)
     for s in skipped:
         print(f"skipped {s}", file=sys.stderr)
     builder = functools.partial(
