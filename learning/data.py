@@ -190,7 +190,9 @@ def random_input_trajectories(
     """
     steps = int(round(settings.random_horizon / settings.dt))
     n, m = system.state_dim, system.input_dim
-    b = settings.random_input_bound
+    # A system may scale the random-input range to its own input normalization
+    # (the quadrotors: ±1 tumbles the airframe within a second).
+    b = settings.random_input_bound * float(getattr(system, "random_input_scale", 1.0))
     x = system.state_box().sample(count, rng)
     inputs = rng.uniform(-b, b, size=(count, steps, m))
     states = np.empty((count, steps + 1, n))

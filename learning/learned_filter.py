@@ -30,6 +30,7 @@ __all__ = [
     "check_modules",
     "filter_from_modules",
     "filter_from_run",
+    "numpy_adapters",
     "run_barrier",
 ]
 
@@ -106,11 +107,38 @@ def filter_from_modules(
     for module in (dynamics, policy, barrier):
         if isinstance(module, torch.nn.Module):
             module.eval()
-    F = TorchDynamics(dynamics, dtype)
-    law = TrackingLaw(TorchPolicy(policy, dtype), F, float(gain))
-    return ICBFFilter(
-        F, TorchBarrier(barrier, dtype), law, dt=dt, gamma=gamma, mode=mode, **filter_options
+    F, pi, h = numpy_adapters(dynamics, policy, barrier, dtype)
+    law = TrackingLaw(pi, F, float(gain))
+    return ICBFFilter(F, h, law, dt=dt, gamma=gamma, mode=mode, **filter_options)
+
+
+def numpy_adapters(
+    dynamics: Any, policy: Any, barrier: Any, dtype: torch.dtype = torch.float32
+) -> tuple[Any, Any, Any]:
+    """Filter-protocol adapters for the three modules.
+
+    Our own networks (``DynamicsNet``, ``PolicyNet``, ``BarrierNet``,
+    ``StructuredBarrier``) get the numpy batch-1 path of
+    ``learning.fast_inference`` (about 10× faster per step than torch eager);
+    any other module or function gets the torch autograd adapters.
+    """
+    from .fast_inference import NumpyBarrier, NumpyDynamics, NumpyPolicy, NumpyStructuredBarrier
+    from .networks import BarrierNet, DynamicsNet, PolicyNet
+    from .shaping import StructuredBarrier
+
+    F: Any = (
+        NumpyDynamics(dynamics)
+        if isinstance(dynamics, DynamicsNet)
+        else TorchDynamics(dynamics, dtype)
     )
+    pi: Any = NumpyPolicy(policy) if isinstance(policy, PolicyNet) else TorchPolicy(policy, dtype)
+    if isinstance(barrier, BarrierNet):
+        h: Any = NumpyBarrier(barrier)
+    elif isinstance(barrier, StructuredBarrier) and isinstance(barrier.dynamics, DynamicsNet):
+        h = NumpyStructuredBarrier(barrier, NumpyDynamics(barrier.dynamics), soft_min=True)
+    else:
+        h = TorchBarrier(barrier, dtype)
+    return F, pi, h
 
 
 BARRIERS = ("network", "structured")

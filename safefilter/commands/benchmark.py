@@ -120,18 +120,15 @@ def build(
     if base in FILTER_VARIANTS:
         if run_dir is None:
             raise SystemExit(f"method {method!r} needs --run RUN_DIR (a trained run folder)")
-        from learning.learned_filter import STRUCTURED_GAMMA, run_barrier
-
-        from ..torch_models import TorchBarrier, TorchDynamics, TorchPolicy
+        from learning.learned_filter import STRUCTURED_GAMMA, numpy_adapters, run_barrier
 
         run = _load(run_dir)
         system = run.system
-        dyn = TorchDynamics(run.dynamics)
-        pol: Any = TorchPolicy(run.policy)
+        structured = base.startswith("learned-struct")
+        barrier_module = run_barrier(run, "structured" if structured else "network")
+        dyn, pol, barrier = numpy_adapters(run.dynamics, run.policy, barrier_module)
         if sup:
             pol = GoalSwitchingPolicy(pol, goal=system.goal, position_index=_position_index(system))
-        structured = base.startswith("learned-struct")
-        barrier = run_barrier(run, "structured" if structured else "network")
         opts: dict[str, Any] = dict(dt=run.dt, gamma=STRUCTURED_GAMMA if structured else run.gamma)
         if base in ("learned-cf", "learned-struct-cf"):
             opts["mode"] = "closed_form"
@@ -141,7 +138,7 @@ def build(
             opts.update(mode="qp", solver="osqp_direct")
         else:
             opts.update(mode="closed_form", input_update="paper")
-        filt = ICBFFilter(dyn, TorchBarrier(barrier), TrackingLaw(pol, dyn, run.gain), **opts)
+        filt = ICBFFilter(dyn, barrier, TrackingLaw(pol, dyn, run.gain), **opts)
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
     if base == "nmpc":
         from ..nmpc import NMPC
@@ -202,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
-    run_dir = args.run or f"runs/{args.system.replace('_', '-')}-{args.preset}"
+    run_dir = args.run or f"runs/{args.system}-{args.preset}"
     out = args.out or Path("out/benchmark") / f"{args.system}-{args.preset}-seed{args.seed}"
     dt = 0.1
     system = make_system(args.system, obstacles=args.obstacles, seed=args.seed)

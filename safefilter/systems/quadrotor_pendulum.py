@@ -96,6 +96,9 @@ class QuadrotorPendulum:
     input_radius: float = 0.5
     goal: np.ndarray = field(default_factory=lambda: np.zeros(3))
     name: str = "quadrotor_pendulum"
+    random_input_scale: float = 0.1
+    """[choice] Random-input data use ``scale·[−1, 1]^m``: full-range normalized
+    deviations tumble the airframe past the Euler singularity within a second."""
     state_dim: int = 16
     input_dim: int = 4
 

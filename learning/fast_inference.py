@@ -1,0 +1,253 @@
+"""Batch-1 inference of the three networks in numpy, with exact Jacobians.
+
+In the control loop the filter evaluates one (x, u) per step. PyTorch eager
+costs ~10 µs per op and an autograd pass per gradient, which made the
+learned filter step ~2–3 ms (measured: about as slow per trajectory as the
+CasADi NMPC). These adapters read the weights of ``DynamicsNet``,
+``PolicyNet`` and ``BarrierNet`` once and compute values and Jacobians with a
+handful of numpy matrix products:
+
+    z = (φ(x, u) − μ)/σ,  a_0 = z,  a_l = σ_l(W_l a_{l−1} + b_l),  y = W_L a_{L−1} + b_L
+    ∂y/∂z = W_L D_{L−1} W_{L−1} ⋯ D_1 W_1,   D_l = diag(σ_l′)
+
+with φ the feature map (angles as cos, sin). They implement the filter's
+protocols (``Dynamics``, ``Policy`` with ``jacobian``, ``Barrier.rows``) and match
+the torch modules to float32 round-off (tests/test_learning_fast.py).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from safefilter.protocols import BarrierRows
+from solvers.exceptions import ProblemError
+
+__all__ = ["NumpyDynamics", "NumpyPolicy", "NumpyBarrier", "NumpyStructuredBarrier"]
+
+
+class _MLP:
+    """Weights of an ``MLP`` (Linear / activation stack) as float64 arrays."""
+
+    def __init__(self, mlp: Any) -> None:
+        layers = list(mlp.net)
+        self.weights: list[np.ndarray] = []
+        self.biases: list[np.ndarray] = []
+        self.activation = ""
+        for layer in layers:
+            if isinstance(layer, torch.nn.Linear):
+                self.weights.append(layer.weight.detach().double().numpy().copy())
+                self.biases.append(layer.bias.detach().double().numpy().copy())
+            else:
+                name = type(layer).__name__.lower()
+                if name not in ("tanh", "relu", "softplus"):
+                    raise ProblemError(f"unsupported activation {type(layer).__name__}")
+                if isinstance(layer, torch.nn.Softplus) and (
+                    layer.beta != 1 or layer.threshold != 20
+                ):
+                    raise ProblemError("only Softplus(beta=1, threshold=20) is supported")
+                self.activation = name
+
+    def value_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """y (out,) and ∂y/∂z (out, in) at one z (in,)."""
+        derivs = []
+        a = z
+        for W, b in zip(self.weights[:-1], self.biases[:-1]):
+            pre = W @ a + b
+            if self.activation == "tanh":
+                a = np.tanh(pre)
+                derivs.append(1.0 - a * a)
+            elif self.activation == "relu":
+                a = np.maximum(pre, 0.0)
+                derivs.append((pre > 0.0).astype(float))
+            else:  # softplus, torch's threshold: linear above 20
+                big = pre > 20.0
+                a = np.where(big, pre, np.log1p(np.exp(np.minimum(pre, 20.0))))
+                derivs.append(np.where(big, 1.0, 1.0 / (1.0 + np.exp(-pre))))
+        y = self.weights[-1] @ a + self.biases[-1]
+        J = self.weights[-1]
+        for W, d in zip(reversed(self.weights[:-1]), reversed(derivs)):
+            J = (J * d) @ W
+        return y, J
+
+
+class _Features:
+    """The ``_Features`` map and its Jacobian with respect to (x, u)."""
+
+    def __init__(self, features: Any) -> None:
+        self.n, self.m = int(features.state_dim), int(features.input_dim)
+        self.angles = np.asarray(features.angle_indices, dtype=int)
+        self.plain = np.asarray([i for i in range(self.n) if i not in set(self.angles.tolist())])
+        self.mean = features.mean.detach().double().numpy().copy()
+        self.std = features.std.detach().double().numpy().copy()
+        # d raw / d (x, u): constant rows for plain coordinates and u, filled per call for angles
+        dim = self.mean.size
+        self._J = np.zeros((dim, self.n + self.m))
+        self._J[np.arange(self.plain.size), self.plain] = 1.0
+        k0 = self.plain.size + 2 * self.angles.size
+        self._J[k0 + np.arange(self.m), self.n + np.arange(self.m)] = 1.0
+        self._rows_cos = self.plain.size + np.arange(self.angles.size)
+        self._rows_sin = self._rows_cos + self.angles.size
+
+    def value_and_jacobian(
+        self, x: np.ndarray, u: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        a = x[self.angles]
+        c, s = np.cos(a), np.sin(a)
+        parts = [x[self.plain], c, s] + ([u] if u is not None and self.m else [])
+        z = (np.concatenate(parts) - self.mean) / self.std
+        J = self._J.copy()
+        J[self._rows_cos, self.angles] = -s
+        J[self._rows_sin, self.angles] = c
+        return z, J / self.std[:, None]
+
+
+def _as_float(x: Any) -> np.ndarray:
+    return np.asarray(x, dtype=float).reshape(-1)
+
+
+class NumpyDynamics:
+    """``F_θ(x, u)`` (n,) from a ``DynamicsNet``; ``jacobian`` gives ∂F/∂(x, u) (n, n+m)."""
+
+    def __init__(self, module: Any) -> None:
+        self.features = _Features(module.features)
+        self.mlp = _MLP(module.mlp)
+        self.out_mean = module.out_mean.detach().double().numpy().copy()
+        self.out_std = module.out_std.detach().double().numpy().copy()
+        self._key: bytes | None = None
+        self._last: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
+
+    def value_and_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """F (n,) and ∂F/∂(x, u) (n, n+m); the last point's result is reused."""
+        x, u = _as_float(x), _as_float(u)
+        key = x.tobytes() + u.tobytes()
+        if key != self._key:
+            z, Jz = self.features.value_and_jacobian(x, u)
+            y, Jy = self.mlp.value_and_jacobian(z)
+            self._key = key
+            self._last = (self.out_mean + self.out_std * y, (self.out_std[:, None] * Jy) @ Jz)
+        return self._last
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 2:  # batched callers (plots, data checks) take the exact same map
+            return np.stack([self(xi, ui) for xi, ui in zip(x, np.asarray(u, dtype=float))])
+        u = _as_float(u)
+        if x.tobytes() + u.tobytes() == self._key:
+            return self._last[0].copy()
+        z, _ = self.features.value_and_jacobian(x, u)
+        a = z
+        for W, b in zip(self.mlp.weights[:-1], self.mlp.biases[:-1]):
+            pre = W @ a + b
+            if self.mlp.activation == "tanh":
+                a = np.tanh(pre)
+            elif self.mlp.activation == "relu":
+                a = np.maximum(pre, 0.0)
+            else:
+                a = np.where(pre > 20.0, pre, np.log1p(np.exp(np.minimum(pre, 20.0))))
+        return self.out_mean + self.out_std * (self.mlp.weights[-1] @ a + self.mlp.biases[-1])
+
+
+class NumpyPolicy:
+    """``π_θ(x)`` (m,) from a ``PolicyNet`` (with its smooth radial saturation) and ∂π/∂x."""
+
+    def __init__(self, module: Any) -> None:
+        self.features = _Features(module.features)
+        self.mlp = _MLP(module.mlp)
+        self.out_mean = module.out_mean.detach().double().numpy().copy()
+        self.out_std = module.out_std.detach().double().numpy().copy()
+        self.saturation = None if module.saturation is None else float(module.saturation)
+        self._key: bytes | None = None
+        self._last: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
+
+    def value_and_jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """π (m,) and ∂π/∂x (m, n); the last point's result is reused (φ asks for both)."""
+        x = _as_float(x)
+        key = x.tobytes()
+        if key == self._key:
+            return self._last
+        self._key, self._last = key, self._evaluate(x)
+        return self._last
+
+    def _evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        z, Jz = self.features.value_and_jacobian(x, None)
+        y, Jy = self.mlp.value_and_jacobian(z)
+        raw = self.out_mean + self.out_std * y
+        J = (self.out_std[:, None] * Jy) @ Jz
+        if self.saturation is None:
+            return raw, J
+        # π = g(‖z‖) z with g(s) = r tanh(s/r)/s; ∂π/∂z = g I + g'(s) z zᵀ/s
+        r = self.saturation
+        s = float(np.sqrt(raw @ raw + 1e-12))
+        t = np.tanh(s / r)
+        g = r * t / s
+        dg = ((1.0 - t * t) * s - r * t) / (s * s)
+        S = g * np.eye(raw.size) + (dg / s) * np.outer(raw, raw)
+        return g * raw, S @ J
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 2:
+            return np.stack([self.value_and_jacobian(xi)[0] for xi in x])
+        return self.value_and_jacobian(x)[0].copy()
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """∂π/∂x (m, n)."""
+        return self.value_and_jacobian(x)[1]
+
+
+class NumpyBarrier:
+    """``h_θ(x, u)`` from a ``BarrierNet`` as a one-row ``Barrier`` (h ≥ 0 safe)."""
+
+    def __init__(self, module: Any) -> None:
+        self.features = _Features(module.features)
+        self.mlp = _MLP(module.mlp)
+        self.scale = float(module.out_scale)
+        self.n = self.features.n
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> BarrierRows:
+        """h (1,), dh_dx (1, n), dh_du (1, m)."""
+        z, Jz = self.features.value_and_jacobian(_as_float(x), _as_float(u))
+        y, Jy = self.mlp.value_and_jacobian(z)
+        g = self.scale * (Jy @ Jz)
+        return BarrierRows(self.scale * y, g[:, : self.n], g[:, self.n :])
+
+
+class NumpyStructuredBarrier:
+    """``learning.shaping.StructuredBarrier`` in numpy, as one row per obstacle plus the
+    input row (so the QP mode keeps them apart) or their soft-min (``soft_min=True``)."""
+
+    def __init__(self, structured: Any, dynamics: NumpyDynamics, soft_min: bool = False) -> None:
+        self.dynamics = dynamics
+        self.index = structured.index.numpy().astype(int)
+        self.centers = structured.centers.double().numpy()
+        self.radii = structured.radii.double().numpy()
+        self.u_center = structured.u_center.double().numpy()
+        self.r_u = float(structured.r_u)
+        self.alpha, self.beta = float(structured.alpha), float(structured.beta)
+        self.soft_min = bool(soft_min)
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> BarrierRows:
+        x, u = _as_float(x), _as_float(u)
+        n = x.size
+        f, J = self.dynamics.value_and_jacobian(x, u)
+        p, pdot, Jp = x[self.index], f[self.index], J[self.index]  # Jp: (d, n+m)
+        d = p - self.centers  # (M, d)
+        h = 2.0 * d @ pdot + self.alpha * ((d * d).sum(1) - self.radii**2)
+        grad = 2.0 * d @ Jp  # through ṗ_θ(x, u)
+        grad[:, self.index] += 2.0 * pdot + 2.0 * self.alpha * d
+        e = u - self.u_center
+        h_u = self.r_u**2 - e @ e
+        g_u = np.concatenate([np.zeros(n), -2.0 * e])
+        rows = BarrierRows(
+            np.append(h, h_u),
+            np.vstack([grad[:, :n], g_u[None, :n]]),
+            np.vstack([grad[:, n:], g_u[None, n:]]),
+        )
+        if self.soft_min:
+            from safefilter.icbf import soft_min
+
+            return soft_min(rows, self.beta)
+        return rows

@@ -1,0 +1,39 @@
+"""The whole learning pipeline on the ``small`` preset for both quadrotors (issue 5:
+it must run in CI). Quality is reported, not asserted: these checks are that every
+stage produces its outputs and that the analytic oracle stays safe and finite."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("casadi")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("system", ["quadrotor", "quadrotor_pendulum"])
+def test_small_pipeline_runs_end_to_end(system: str, tmp_path) -> None:
+    import torch
+
+    from learning.checkpoints import load_run
+    from learning.pipeline import run_pipeline
+
+    torch.set_num_threads(1)
+    out = tmp_path / system
+    run_pipeline(system=system, preset="small", out=out, seed=0)
+    metrics = json.loads((out / "metrics.json").read_text())
+    for name in ("D_F", "D_c", "D_h", "D_h_test"):
+        assert (out / "data" / f"{name}.npz").exists()
+    assert all((out / f).exists() for f in metrics["figures"])
+    run = load_run(out)
+    n, m = run.system.state_dim, run.system.input_dim
+    x, u = torch.zeros(3, n), torch.zeros(3, m)
+    assert run.barrier(x, u).shape == (3,) and run.dynamics(x, u).shape == (3, n)
+    oracle = metrics["closed_loop"]["oracle (true F, analytic h, nominal)"]
+    assert oracle["collision_steps"] == 0
+    assert oracle["non_finite_trajectories"] == 0
+    for row in metrics["closed_loop"].values():
+        assert np.isfinite(row["controller_time_per_trajectory_s"])
