@@ -113,14 +113,20 @@ def filter_from_modules(
 
 
 def numpy_adapters(
-    dynamics: Any, policy: Any, barrier: Any, dtype: torch.dtype = torch.float32
+    dynamics: Any,
+    policy: Any,
+    barrier: Any,
+    dtype: torch.dtype = torch.float32,
+    structured_rows: str = "softmin",
 ) -> tuple[Any, Any, Any]:
     """Filter-protocol adapters for the three modules.
 
     Our own networks (``DynamicsNet``, ``PolicyNet``, ``BarrierNet``,
     ``StructuredBarrier``) get the numpy batch-1 path of
     ``learning.fast_inference`` (about 10× faster per step than torch eager);
-    any other module or function gets the torch autograd adapters.
+    any other module or function gets the torch autograd adapters. A structured
+    barrier gives its soft-min (``structured_rows="softmin"``, one row, for the
+    closed form) or one row per obstacle plus the input row (``"multi"``, for the QP).
     """
     from .fast_inference import NumpyBarrier, NumpyDynamics, NumpyPolicy, NumpyStructuredBarrier
     from .networks import BarrierNet, DynamicsNet, PolicyNet
@@ -135,7 +141,9 @@ def numpy_adapters(
     if isinstance(barrier, BarrierNet):
         h: Any = NumpyBarrier(barrier)
     elif isinstance(barrier, StructuredBarrier) and isinstance(barrier.dynamics, DynamicsNet):
-        h = NumpyStructuredBarrier(barrier, NumpyDynamics(barrier.dynamics), soft_min=True)
+        h = NumpyStructuredBarrier(
+            barrier, NumpyDynamics(barrier.dynamics), soft_min=structured_rows == "softmin"
+        )
     else:
         h = TorchBarrier(barrier, dtype)
     return F, pi, h

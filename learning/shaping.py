@@ -64,8 +64,8 @@ class StructuredBarrier(torch.nn.Module):
     A torch module ``h(x (N,n), u (N,m)) -> (N,)``, h ≥ 0 safe, that plugs into
     ``TorchBarrier`` and the verifier like the neural h_θ. It needs position
     derivatives that depend on u (relative degree 1, as for the vehicle).
-    Measured on the vehicle's paper run (100 starts, π_θ, F_θ, γ₀ = α = 5):
-    0 collisions, where the paper's neural h_θ collided (see README).
+    ``inflate`` (m) and ``input_margin`` absorb F_θ's error: without them the QP's
+    separate rows let the state creep ~1 mm inside an obstacle (measured).
     """
 
     def __init__(
@@ -74,7 +74,7 @@ class StructuredBarrier(torch.nn.Module):
         system: Any,
         alpha: float = 5.0,
         beta: float = 15.0,
-        inflate: float = 0.0,
+        inflate: float = 0.01,
         input_margin: float = 0.01,
     ) -> None:
         super().__init__()

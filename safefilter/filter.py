@@ -49,7 +49,8 @@ class FilterResult:
     ``u_next`` (m,) the next input; ``v`` (m,) the correction; ``h`` (k,) the
     barrier rows at (x, u) (≥ 0 safe); ``p`` (k', m) and ``q`` (k',) the QP rows
     (k' = 1 after the soft-min); ``phi`` (m,); ``solution`` the solver's record;
-    ``compute_time`` seconds for the whole step.
+    ``compute_time`` seconds for the whole step; ``guarded`` True when the input-set
+    guard shortened the step (see ICBFFilter's ``input_set``).
     """
 
     u_next: np.ndarray
@@ -60,6 +61,7 @@ class FilterResult:
     phi: np.ndarray
     solution: ICBFSolution
     compute_time: float
+    guarded: bool = False
 
     @property
     def status(self) -> Status:
@@ -101,6 +103,12 @@ class ICBFFilter:
         Soft-min sharpness for the closed-form mode (1/units of h).
     solver_options : dict
         Passed to the back-end.
+    input_set : Ball or None
+        The known input set U. When given, a step whose Euler update
+        ``u + Δt(φ + v)`` would leave U is shortened along the same direction to
+        end on ∂U, and the result says ``guarded``. [choice] The ICBF condition is
+        a continuous-time statement; with a large φ (a policy that changes fast)
+        one Δt step can overshoot U even though ḣ ≥ −γ(h) holds at the start.
     """
 
     def __init__(
@@ -123,6 +131,7 @@ class ICBFFilter:
         slack_mode: str = "exact",
         beta: float = 15.0,
         solver_options: dict[str, Any] | None = None,
+        input_set: Any = None,
     ) -> None:
         if mode not in MODES:
             raise ProblemError(f"mode must be one of {MODES}, got {mode!r}")
@@ -159,6 +168,10 @@ class ICBFFilter:
         self.slack_weight = float(slack_weight)
         self.slack_mode = slack_mode
         self.solver_options = dict(solver_options or {})
+        self.input_set = input_set
+        if input_set is not None:
+            self._u_center = np.asarray(input_set.center, dtype=float)
+            self._u_radius = float(input_set.radius)
         self._bounds_in = (v_lb, v_ub, u_lb, u_ub)
         self._soft_in = soft
         self._m: int | None = None
@@ -254,10 +267,26 @@ class ICBFFilter:
             u_next = u + self.dt * (phi + v)
         if not math.isfinite(float(u_next.sum())):
             u_next = u.copy()
+        guarded = False
+        if self.input_set is not None:
+            u_next, guarded = self._guard(u, u_next)
         elapsed = time.perf_counter() - start
-        return u_next, FilterResult(u_next, v, rows.h, p, q, phi, sol, elapsed)
+        return u_next, FilterResult(u_next, v, rows.h, p, q, phi, sol, elapsed, guarded)
 
     __call__ = step
+
+    def _guard(self, u: np.ndarray, u_next: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Shorten ``u → u_next`` to end on the ball U when it would leave it."""
+        c, r = self._u_center, self._u_radius
+        d = u_next - c
+        if float(d @ d) <= r * r:
+            return u_next, False
+        e, step = u - c, u_next - u
+        a, b, cc = float(step @ step), 2.0 * float(e @ step), float(e @ e) - r * r
+        if cc >= 0.0 or a == 0.0:  # u itself is on or outside ∂U: project radially
+            return c + d * (r / math.sqrt(float(d @ d))), True
+        s = (-b + math.sqrt(b * b - 4.0 * a * cc)) / (2.0 * a)
+        return u + min(max(s, 0.0), 1.0) * step, True
 
     def _closed_form(self, p: np.ndarray, q: float) -> ICBFSolution:
         t0 = time.perf_counter()

@@ -279,3 +279,29 @@ def test_metrics_cost_matches_manual_sum() -> None:
     m = sf.trajectory_metrics(veh, traj)
     assert np.isclose(m.cost, 1.0 + 0.25 + 0.1 * (1.0 + 0.5))
     assert m.success and m.time_to_goal == pytest.approx(0.2)
+
+
+def test_input_set_guard_keeps_u_in_the_ball_and_says_so() -> None:
+    veh = sf.Vehicle()
+
+    class Jumpy:
+        """A law with a huge φ: one Euler step would leave U."""
+
+        policy = sf.VehicleGoToGoal()
+
+        def __call__(self, x, u, f=None):
+            return np.array([-20.0, 0.0])
+
+    filt = sf.ICBFFilter(
+        veh.dynamics, veh.analytic_barrier(), Jumpy(), dt=0.1, gamma=5.0, input_set=veh.input_set
+    )
+    u = np.array([0.3, 0.1])
+    u_next, res = filt.step(np.array([0.9, 0.9, 0.0]), u)
+    assert res.guarded and np.isclose(np.linalg.norm(u_next), 0.5)
+    direction = (u_next - u) / np.linalg.norm(u_next - u)
+    assert np.allclose(direction, [-1.0, 0.0], atol=1e-9)  # same direction, shortened
+    free = sf.ICBFFilter(
+        veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1, input_set=veh.input_set
+    )
+    _, res = free.step(np.array([0.9, 0.9, 0.0]), np.zeros(2))
+    assert not res.guarded

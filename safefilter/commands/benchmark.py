@@ -115,6 +115,7 @@ def build(
             TrackingLaw(policy, system.dynamics),
             dt=dt,
             gamma=cfg["gamma"],
+            input_set=system.input_set,
         )
         return system, (_supervise(system, filt, policy, dt) if sup else filt.step)
     if base in FILTER_VARIANTS:
@@ -126,7 +127,13 @@ def build(
         system = run.system
         structured = base.startswith("learned-struct")
         barrier_module = run_barrier(run, "structured" if structured else "network")
-        dyn, pol, barrier = numpy_adapters(run.dynamics, run.policy, barrier_module)
+        multi = base == "learned-struct-qp"  # the QP keeps the rows apart, like the oracle
+        dyn, pol, barrier = numpy_adapters(
+            run.dynamics,
+            run.policy,
+            barrier_module,
+            structured_rows="multi" if multi else "softmin",
+        )
         if sup:
             pol = GoalSwitchingPolicy(pol, goal=system.goal, position_index=_position_index(system))
         opts: dict[str, Any] = dict(dt=run.dt, gamma=STRUCTURED_GAMMA if structured else run.gamma)
@@ -138,7 +145,9 @@ def build(
             opts.update(mode="qp", solver="osqp_direct")
         else:
             opts.update(mode="closed_form", input_update="paper")
-        filt = ICBFFilter(dyn, barrier, TrackingLaw(pol, dyn, run.gain), **opts)
+        filt = ICBFFilter(
+            dyn, barrier, TrackingLaw(pol, dyn, run.gain), input_set=system.input_set, **opts
+        )
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
     if base == "nmpc":
         from ..nmpc import NMPC

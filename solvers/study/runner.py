@@ -175,6 +175,17 @@ def default_configs(only: Sequence[str] | None = None) -> list[SolverConfig]:
                 settings=_jsonable({**loose, "eps_abs": 1e-3, "eps_rel": 1e-3, "max_iter": 4000}),
             )
         )
+    if "daqp_direct" in names:
+        from ..backends.daqp_direct_ import SETTINGS as DAQP_SETTINGS
+        from ..backends.daqp_direct_ import DAQPDirectBackend
+
+        configs.append(
+            SolverConfig(
+                "daqp_direct",
+                partial(DAQPDirectBackend, dict(DAQP_SETTINGS)),
+                settings=_jsonable(DAQP_SETTINGS),
+            )
+        )
     for name in names:
         backend = registry.get_backend(name)
         if not isinstance(backend, QpsolversBackend):
