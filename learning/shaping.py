@@ -68,6 +68,11 @@ class StructuredBarrier(torch.nn.Module):
     separate rows let the state creep ~1 mm inside an obstacle (measured).
     """
 
+    index: torch.Tensor
+    centers: torch.Tensor
+    radii: torch.Tensor
+    u_center: torch.Tensor
+
     def __init__(
         self,
         dynamics: torch.nn.Module,

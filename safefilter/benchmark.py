@@ -187,10 +187,10 @@ def to_markdown(
     nmpc = paper.get("NMPC")
     head = (
         "| method | comp. time / traj (s) | cost (successful) | success | collisions "
-        "(steps / traj) | input viol. | min clearance | time ÷ NMPC | cost ÷ NMPC (both "
-        "complete, n) | paper time ÷ NMPC | paper cost ÷ NMPC |"
+        "(steps / traj) | input viol. | min clearance | diverged | time ÷ NMPC | cost ÷ NMPC "
+        "(both complete, n) | paper time ÷ NMPC | paper cost ÷ NMPC |"
     )
-    lines = [head, "|" + "---|" * 11]
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         pname = paper_names.get(r["method"])
         pt = pc = "—"
@@ -201,7 +201,7 @@ def to_markdown(
             f"| {r['method']} | {r['time_mean_s']:.4f} ± {r['time_std_s']:.4f} | "
             f"{_fmt(r['cost_mean_successful'], '.2f')} | {r['success']}/{r['starts']} | "
             f"{r['collision_steps']} / {r['collision_trajectories']} | "
-            f"{r['input_violation_steps']} | {r['min_clearance']:.4f} | "
+            f"{r['input_violation_steps']} | {r['min_clearance']:.4f} | {r['non_finite']} | "
             f"{_fmt(r.get('time_ratio', math.nan))} | "
             f"{_fmt(r.get('cost_ratio_both', math.nan))} ({r.get('both_complete', '—')}) | "
             f"{pt} | {pc} |"
@@ -245,12 +245,23 @@ def write_figures(
     fig, ax = plt.subplots(figsize=(6.5, 6))
     for c, r in zip(system.obstacles.centers, system.obstacles.radii):
         ax.add_patch(plt.Circle(c[:2], r, color="tab:red", alpha=0.3, lw=0))
+    box = system.state_box()
+    index = np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)[:2]
+    lo, hi = box.lo[index] - 0.1, box.hi[index] + 0.1
     for method, recs in records.items():
-        pos = np.asarray(recs[start]["positions"])
-        ax.plot(pos[:, 0], pos[:, 1], lw=1.3, label=method)
+        pos = np.asarray(recs[start]["positions"], dtype=float)
+        escaped = not np.all(np.isfinite(pos)) or np.any(pos[:, :2] < lo) or np.any(pos[:, :2] > hi)
+        ax.plot(
+            pos[:, 0],
+            pos[:, 1],
+            lw=1.3,
+            label=f"{method} (left the workspace)" if escaped else method,
+        )
     pos0 = np.asarray(next(iter(records.values()))[start]["positions"])[0]
     ax.plot(pos0[0], pos0[1], "ko", ms=4)
     ax.plot(*np.asarray(system.goal)[:2], "*", ms=14, color="tab:green")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")

@@ -10,7 +10,8 @@ import math
 
 import numpy as np
 
-from .fallback import fallback_v, hard_feasible, null_rows
+from .closed_form import P_NORM_EPS
+from .fallback import NULL_ROW_Q_TOL, fallback_v, hard_feasible
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
 
@@ -47,25 +48,31 @@ def finalize(
     if w is None or problem.bounds_empty:
         status = Status.SOLVER_FAILED if hard_feasible(problem) else Status.INFEASIBLE
         return _fallback(problem, status, solver, solve_time, iterations, message)
-    if _has_null_hard_row(problem):
-        return _fallback(
-            problem,
-            Status.INFEASIBLE,
-            solver,
-            solve_time,
-            iterations,
-            "a hard row has ‖p_i‖² ≤ P_NORM_EPS and q_i > 0: no v satisfies it",
-        )
-    v = np.minimum(np.maximum(w[:m], problem.lower), problem.upper)
-    residual = (problem.p @ v - problem.q).tolist()
+    p = problem.p
+    v = w[:m].copy()  # never a view into a solver-owned buffer
+    if problem.has_bounds:
+        v = np.minimum(np.maximum(v, problem.lower), problem.upper)
+    residual = (p @ v - problem.q).tolist()
     q_list = problem.q.tolist()
+    pp_list = np.einsum("ij,ij->i", p, p).tolist()
     soft = problem.soft_index.tolist() if problem.n_soft else ()
     slack = [0.0] * len(residual)
     active = []
     relaxed = False
     worst = 0.0
     for i, r in enumerate(residual):
-        tol = 1.0 + abs(q_list[i])
+        qi = q_list[i]
+        tol = 1.0 + abs(qi)
+        if pp_list[i] <= P_NORM_EPS and qi > NULL_ROW_Q_TOL * tol and not (soft and i in soft):
+            # a null hard row with q > 0: the closed form's convention, for every back-end
+            return _fallback(
+                problem,
+                Status.INFEASIBLE,
+                solver,
+                solve_time,
+                iterations,
+                "a hard row has ‖p_i‖² ≤ P_NORM_EPS and q_i > 0: no v satisfies it",
+            )
         if soft and i in soft:
             if r < 0.0:
                 slack[i] = -r
@@ -99,10 +106,6 @@ def finalize(
         message,
         iterations,
     )
-
-
-def _has_null_hard_row(problem: ICBFProblem) -> bool:
-    return bool(np.any(null_rows(problem.p, problem.q) & ~problem.soft))
 
 
 def _bound_active(problem: ICBFProblem, v: np.ndarray) -> np.ndarray:

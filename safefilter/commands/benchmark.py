@@ -104,10 +104,13 @@ def build(
             if "alpha" in cfg
             else system.analytic_barrier()
         )
-        policy = GoalSwitchingPolicy(system.nominal()) if sup else system.nominal()
-        if sup and not hasattr(system.nominal(), "goal"):
+        nominal = system.nominal()
+        policy: Any = nominal
+        if sup and hasattr(nominal, "goal"):
+            policy = GoalSwitchingPolicy(nominal)
+        elif sup:
             policy = GoalSwitchingPolicy(
-                system.nominal(), goal=system.goal, position_index=_position_index(system)
+                nominal, goal=system.goal, position_index=_position_index(system)
             )
         filt = ICBFFilter(
             system.dynamics,
