@@ -75,5 +75,9 @@ def hard_feasible(problem: ICBFProblem) -> bool:
         (None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi)
         for lo, hi in zip(problem.lower, problem.upper)
     ]
-    res = linprog(np.zeros(problem.m), A_ub=-p, b_ub=-q, bounds=bounds, method="highs")
+    # Feasible within the tolerance finalize() accepts, so the two never disagree.
+    from ._finalize import FEASIBILITY_TOL
+
+    slackened = q - FEASIBILITY_TOL * (1.0 + np.abs(q))
+    res = linprog(np.zeros(problem.m), A_ub=-p, b_ub=-slackened, bounds=bounds, method="highs")
     return bool(res.status == 0)

@@ -24,7 +24,9 @@ class TrueVehicleDynamics(torch.nn.Module):
 def test_structured_barrier_equals_soft_min_of_analytic_rows() -> None:
     veh = sf.Vehicle()
     analytic = veh.analytic_barrier(alpha=5.0, margin=0.0)
-    h = StructuredBarrier(TrueVehicleDynamics().double(), veh, alpha=5.0, input_margin=0.0)
+    h = StructuredBarrier(
+        TrueVehicleDynamics().double(), veh, alpha=5.0, inflate=0.0, input_margin=0.0
+    )
     h = h.double()
     wrapped = TorchBarrier(h, dtype=torch.float64)
     rng = np.random.default_rng(0)
