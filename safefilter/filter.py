@@ -213,6 +213,16 @@ class ICBFFilter:
         self._soft_index = np.flatnonzero(self._soft)
         finite = [np.isfinite(b).any() for b in (self._v_lb, self._v_ub, self._u_lb, self._u_ub)]
         self._bounded = None if any(finite) else False
+        # The finite-bound pattern of lower/upper is fixed by which bounds are finite.
+        lo_fin = np.isfinite(self._v_lb) | np.isfinite(self._u_lb)
+        hi_fin = np.isfinite(self._v_ub) | np.isfinite(self._u_ub)
+        self._structure = (
+            k,
+            m,
+            tuple(self._soft.tolist()),
+            tuple(lo_fin.tolist()),
+            tuple(hi_fin.tolist()),
+        )
         self._n, self._m, self._k = n, m, k
 
     # ------------------------------------------------------------------- step
@@ -258,6 +268,7 @@ class ICBFFilter:
                 self.slack_mode,
                 soft_index=self._soft_index,
                 bounded=self._bounded,
+                structure=self._structure,
             )
             sol = solve_qp(prob, self.solver, **self.solver_options)
         v = sol.v

@@ -111,7 +111,14 @@ def finalize(
 def _bound_active(problem: ICBFProblem, v: np.ndarray) -> np.ndarray:
     if not problem.has_bounds:
         return np.zeros(problem.m, dtype=bool)
-    return (np.abs(v - problem.lower) <= ACTIVE_TOL) | (np.abs(v - problem.upper) <= ACTIVE_TOL)
+    # m is tiny: a list comprehension beats four numpy calls here.
+    lo, hi = problem.lower.tolist(), problem.upper.tolist()
+    return np.array(
+        [
+            abs(vi - a) <= ACTIVE_TOL or abs(vi - b) <= ACTIVE_TOL
+            for vi, a, b in zip(v.tolist(), lo, hi)
+        ]
+    )
 
 
 def _fallback(

@@ -151,6 +151,22 @@ class ICBFProblem:
         object.__setattr__(self, "dt", dt)
         object.__setattr__(self, "lower", lower)
         object.__setattr__(self, "upper", upper)
+        # Derived data are computed here, once: a solve (the hot path) only reads them.
+        self._precompute()
+
+    def _precompute(self) -> None:
+        d = self.__dict__
+        lo_fin, hi_fin = np.isfinite(self.lower), np.isfinite(self.upper)
+        d["soft_index"] = np.flatnonzero(self.soft)
+        d["has_bounds"] = bool(lo_fin.any() or hi_fin.any())
+        d["bounds_empty"] = bool(np.any(self.lower > self.upper))
+        d["structure"] = (
+            int(self.p.shape[0]),
+            int(self.p.shape[1]),
+            tuple(self.soft.tolist()),
+            tuple(lo_fin.tolist()),
+            tuple(hi_fin.tolist()),
+        )
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -217,13 +233,14 @@ class ICBFProblem:
         *,
         soft_index: np.ndarray | None = None,
         bounded: bool | None = None,
+        structure: tuple | None = None,
     ) -> ICBFProblem:
         """Build without validation, from arrays the caller has already checked.
 
         For the filter's hot path: ``p`` (k, m) and ``q`` (k,) finite float64,
         ``soft`` bool (k,), and the combined box ``lower ≤ v ≤ upper`` (m,).
-        A caller that knows them may pass ``soft_index`` (``flatnonzero(soft)``)
-        and ``bounded=False`` (no finite bound) to skip recomputing them.
+        A caller that knows them may pass ``soft_index`` (``flatnonzero(soft)``),
+        ``bounded=False`` (no finite bound) and ``structure`` to skip recomputing them.
         """
         self = object.__new__(cls)
         d = self.__dict__
@@ -248,6 +265,8 @@ class ICBFProblem:
         if bounded is False:
             d["has_bounds"] = False
             d["bounds_empty"] = False
+        if structure is not None:
+            d["structure"] = structure
         return self
 
     # --------------------------------------------------------------- matrices

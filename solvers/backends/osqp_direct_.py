@@ -98,8 +98,9 @@ class OSQPWorkspace:
         if not self._fresh:
             self._Ax[self._p_pos] = problem.p
             self._l[:k] = problem.q
-            self._l[k : k + m] = np.maximum(problem.lower, -self._infinity)
-            self._u[k : k + m] = np.minimum(problem.upper, self._infinity)
+            if problem.has_bounds:
+                self._l[k : k + m] = np.maximum(problem.lower, -self._infinity)
+                self._u[k : k + m] = np.minimum(problem.upper, self._infinity)
             px = None
             if problem.slack_weight != self.slack_weight:
                 px = np.concatenate(
