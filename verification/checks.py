@@ -69,7 +69,6 @@ __all__ = [
     "CheckSettings",
     "CheckOutcome",
     "CheckAccumulator",
-    "ConnectedBarrier",
     "PointBatch",
     "evaluate_points",
     "run_checks",
@@ -252,24 +251,6 @@ class _RecordingPhi:
         return out
 
 
-class ConnectedBarrier:
-    """``h(x, u) + 0·Σx + 0·Σu``: keeps x and u in the autograd graph.
-
-    ``icbf_pq_torch`` differentiates with ``allow_unused=False``, so a barrier that
-    ignores u (p ≡ 0, exactly the planted failure the verifier must report) or x
-    would raise instead of giving a zero gradient. Values and gradients are unchanged.
-    """
-
-    def __init__(self, h_fn: Any) -> None:
-        self.h_fn = h_fn
-
-    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        h = self.h_fn(x, u)
-        if h.dim() == 2 and h.shape[-1] == 1:
-            h = h[:, 0]
-        return h + 0.0 * (x.sum(-1) + u.sum(-1))
-
-
 def _check_shapes(name: str, value: torch.Tensor, shape: tuple[int, ...]) -> None:
     if tuple(value.shape) != shape:
         raise ProblemError(f"{name} must return shape {shape}, got {tuple(value.shape)}")
@@ -292,7 +273,7 @@ def evaluate_points(
     n_pts, n = x.shape
     m = u.shape[1]
     rec = _RecordingPhi(phi_fn)
-    h, p, q = icbf_pq_torch(ConnectedBarrier(h_fn), F_fn, rec, x, u, gamma)
+    h, p, q = icbf_pq_torch(h_fn, F_fn, rec, x, u, gamma)
     _check_shapes("h(x, u) -> p", p, (n_pts, m))
     _check_shapes("q", q, (n_pts,))
     phi = None

@@ -379,9 +379,7 @@ def bounded_margin(
     """``g = v_max‖p‖ − q`` (N,) at x (N, n), u (N, m): the certified margin."""
     from safefilter.torch_models import icbf_pq_torch
 
-    from .checks import ConnectedBarrier
-
-    _, p, q = icbf_pq_torch(ConnectedBarrier(h_fn), F_fn, phi_fn, x, u, gamma)
+    _, p, q = icbf_pq_torch(h_fn, F_fn, phi_fn, x, u, gamma)
     return v_max * p.norm(dim=-1) - q
 
 
