@@ -176,7 +176,13 @@ def filter_from_run(
     (γ₀ = STRUCTURED_GAMMA unless overridden) instead of the neural h_θ.
     """
     gamma = STRUCTURED_GAMMA if barrier == "structured" else run.gamma
-    options = {"dt": run.dt, "gamma": gamma, "gain": run.gain, **filter_options}
+    options = {
+        "dt": run.dt,
+        "gamma": gamma,
+        "gain": run.gain,
+        "input_set": run.system.input_set,  # U is known: guard the discrete step
+        **filter_options,
+    }
     return filter_from_modules(
         run.dynamics,
         run.policy,

@@ -145,7 +145,13 @@ def _oracle(system: Any, policy: Any, preset: Preset) -> ICBFFilter:
         barrier = system.analytic_barrier()
     law = TrackingLaw(policy, system.dynamics, ev.gain)
     return ICBFFilter(
-        system.dynamics, barrier, law, dt=preset.data.dt, gamma=ev.oracle_gamma, mode="qp"
+        system.dynamics,
+        barrier,
+        law,
+        dt=preset.data.dt,
+        gamma=ev.oracle_gamma,
+        mode="qp",
+        input_set=system.input_set,
     )
 
 
@@ -194,7 +200,9 @@ def evaluate_controllers(
             )
             met = trajectory_metrics(system, traj)
             norms = np.linalg.norm(traj.inputs - system.input_set.center, axis=-1)
-            rows.append((met, int(np.sum(norms > radius)), bool(np.isfinite(traj.states).all())))
+            rows.append(
+                (met, int(np.sum(norms > radius + 1e-9)), bool(np.isfinite(traj.states).all()))
+            )
             trajs.append(traj)
         mets = [r[0] for r in rows]
         success = [m.success for m in mets]
