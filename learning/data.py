@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from safefilter.integrators import rk4_step
+from safefilter.systems.base import position_index
 from safefilter.systems.obstacles import Obstacles
 from solvers.exceptions import ProblemError
 
@@ -151,11 +152,8 @@ def angle_indices(system: Any) -> tuple[int, ...]:
 
 
 def position_indices(system: Any) -> tuple[int, ...]:
-    """The state coordinates that ``system.position`` reads (found by probing)."""
-    eye = np.eye(system.state_dim)
-    pos = np.asarray(system.position(eye))  # (n, d)
-    idx = tuple(int(np.argmax(np.abs(pos[:, j]))) for j in range(pos.shape[1]))
-    return idx
+    """The state coordinates that ``system.position`` reads."""
+    return position_index(system)
 
 
 def nominal_policy(system: Any) -> Any:

@@ -22,8 +22,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch
+
+from safefilter.systems.base import position_index
+from solvers.exceptions import ProblemError
 
 __all__ = ["structured_target", "StructuredBarrier"]
 
@@ -33,26 +35,14 @@ def structured_target(
 ) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
     """``target(x (N,n), u (N,m), f (N,n)) -> (N,)`` for ``system``'s obstacles and U.
 
-    ``inflate`` (m) grows every obstacle radius: a margin for h_θ's fit error.
+    The StructuredBarrier formula evaluated on a given F(x, u) (the training data's
+    F_θ values); ``inflate`` (m) grows every obstacle radius: a margin for h_θ's fit
+    error.
     """
-    index = torch.as_tensor(
-        np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)
+    barrier = StructuredBarrier(
+        None, system, alpha=alpha, beta=beta, inflate=inflate, input_margin=0.0
     )
-    centers = torch.as_tensor(system.obstacles.centers, dtype=torch.float32)
-    radii = torch.as_tensor(system.obstacles.radii + inflate, dtype=torch.float32)
-    ball = system.input_set
-    u_center = torch.as_tensor(ball.center, dtype=torch.float32)
-    r_u = float(ball.radius)
-
-    def target(x: torch.Tensor, u: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-        p, pdot = x[:, index], f[:, index]
-        d = p[:, None, :] - centers.to(x)
-        h_obs = 2.0 * (d * pdot[:, None, :]).sum(-1) + alpha * ((d * d).sum(-1) - radii.to(x) ** 2)
-        h_u = r_u**2 - ((u - u_center.to(u)) ** 2).sum(-1)
-        rows = torch.cat([h_obs, h_u[:, None]], dim=1)
-        return -torch.logsumexp(-beta * rows, dim=1) / beta
-
-    return target
+    return barrier.from_derivative
 
 
 class StructuredBarrier(torch.nn.Module):
@@ -75,7 +65,7 @@ class StructuredBarrier(torch.nn.Module):
 
     def __init__(
         self,
-        dynamics: torch.nn.Module,
+        dynamics: torch.nn.Module | None,
         system: Any,
         alpha: float = 5.0,
         beta: float = 15.0,
@@ -85,8 +75,7 @@ class StructuredBarrier(torch.nn.Module):
         super().__init__()
         self.dynamics = dynamics
         self.alpha, self.beta = float(alpha), float(beta)
-        index = np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)
-        self.register_buffer("index", torch.as_tensor(index))
+        self.register_buffer("index", torch.as_tensor(position_index(system)))
         self.register_buffer(
             "centers", torch.as_tensor(system.obstacles.centers, dtype=torch.float32)
         )
@@ -98,7 +87,12 @@ class StructuredBarrier(torch.nn.Module):
         self.r_u = float(ball.radius) - float(input_margin)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        f = self.dynamics(x, u)
+        if self.dynamics is None:
+            raise ProblemError("this StructuredBarrier has no dynamics: use from_derivative")
+        return self.from_derivative(x, u, self.dynamics(x, u))
+
+    def from_derivative(self, x: torch.Tensor, u: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """h at x (N,n), u (N,m) given ẋ = f (N,n)."""
         p, pdot = x[:, self.index], f[:, self.index]
         d = p[:, None, :] - self.centers.to(x)
         h_obs = 2.0 * (d * pdot[:, None, :]).sum(-1) + self.alpha * (

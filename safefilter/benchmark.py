@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from .simulation import simulate, trajectory_metrics
+from .systems.base import position_index
 
 __all__ = [
     "PAPER_TABLES",
@@ -246,7 +247,7 @@ def write_figures(
     for c, r in zip(system.obstacles.centers, system.obstacles.radii):
         ax.add_patch(plt.Circle(c[:2], r, color="tab:red", alpha=0.3, lw=0))
     box = system.state_box()
-    index = np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)[:2]
+    index = np.asarray(position_index(system)[:2])
     lo, hi = box.lo[index] - 0.1, box.hi[index] + 0.1
     for method, recs in records.items():
         pos = np.asarray(recs[start]["positions"], dtype=float)

@@ -35,6 +35,7 @@ from ..benchmark import run_method, write_report
 from ..filter import ICBFFilter
 from ..integral_law import TrackingLaw
 from ..supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from ..systems.base import position_index
 from ..systems.registry import make_system
 
 __all__ = ["main", "ALL_METHODS", "build"]
@@ -65,10 +66,6 @@ PAPER_NAMES = {
 }
 ORACLE_SETTINGS = {"vehicle": dict(alpha=5.0, gamma=5.0)}
 """DESIGN §4's prototype: α = 5 and γ₀ = 5 (γ₀ ≥ α, else the state creeps inside)."""
-
-
-def _position_index(system: Any) -> np.ndarray:
-    return np.asarray(system.position(np.arange(system.state_dim, dtype=float)), dtype=int)
 
 
 @functools.lru_cache(maxsize=4)
@@ -110,7 +107,7 @@ def build(
             policy = GoalSwitchingPolicy(nominal)
         elif sup:
             policy = GoalSwitchingPolicy(
-                nominal, goal=system.goal, position_index=_position_index(system)
+                nominal, goal=system.goal, position_index=position_index(system)
             )
         filt = ICBFFilter(
             system.dynamics,
@@ -138,7 +135,7 @@ def build(
             structured_rows="multi" if multi else "softmin",
         )
         if sup:
-            pol = GoalSwitchingPolicy(pol, goal=system.goal, position_index=_position_index(system))
+            pol = GoalSwitchingPolicy(pol, goal=system.goal, position_index=position_index(system))
         opts: dict[str, Any] = dict(dt=run.dt, gamma=STRUCTURED_GAMMA if structured else run.gamma)
         if base in ("learned-cf", "learned-struct-cf"):
             opts["mode"] = "closed_form"

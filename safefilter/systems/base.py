@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -10,7 +10,7 @@ from ..protocols import Barrier
 from ..sets import Ball, Box
 from .obstacles import Obstacles
 
-__all__ = ["PositionGoalSystem"]
+__all__ = ["PositionGoalSystem", "position_index"]
 
 
 @runtime_checkable
@@ -36,3 +36,10 @@ class PositionGoalSystem(Protocol):
     def analytic_barrier(self) -> Barrier: ...
 
     def sample_initial_states(self, count: int, rng: np.random.Generator) -> np.ndarray: ...
+
+
+def position_index(system: Any) -> tuple[int, ...]:
+    """The state coordinates that ``system.position`` reads, found by probing with the
+    identity (works for any linear selection of the state)."""
+    pos = np.asarray(system.position(np.eye(system.state_dim)))  # (n, d)
+    return tuple(int(np.argmax(np.abs(pos[:, j]))) for j in range(pos.shape[1]))
