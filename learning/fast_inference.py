@@ -50,23 +50,35 @@ class _MLP:
                     raise ProblemError("only Softplus(beta=1, threshold=20) is supported")
                 self.activation = name
 
-    def value_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """y (out,) and ∂y/∂z (out, in) at one z (in,)."""
-        derivs = []
+    def _forward(self, z: np.ndarray, derivs: list[np.ndarray] | None) -> np.ndarray:
+        """y (out,) at z (in,); appends each hidden layer's σ′ to ``derivs`` when given."""
         a = z
+        want = derivs is not None
         for W, b in zip(self.weights[:-1], self.biases[:-1]):
             pre = W @ a + b
             if self.activation == "tanh":
                 a = np.tanh(pre)
-                derivs.append(1.0 - a * a)
+                if want:
+                    derivs.append(1.0 - a * a)  # type: ignore[union-attr]
             elif self.activation == "relu":
                 a = np.maximum(pre, 0.0)
-                derivs.append((pre > 0.0).astype(float))
+                if want:
+                    derivs.append((pre > 0.0).astype(float))  # type: ignore[union-attr]
             else:  # softplus, torch's threshold: linear above 20
                 big = pre > 20.0
                 a = np.where(big, pre, np.log1p(np.exp(np.minimum(pre, 20.0))))
-                derivs.append(np.where(big, 1.0, 1.0 / (1.0 + np.exp(-pre))))
-        y = self.weights[-1] @ a + self.biases[-1]
+                if want:
+                    derivs.append(np.where(big, 1.0, 1.0 / (1.0 + np.exp(-pre))))  # type: ignore[union-attr]
+        return self.weights[-1] @ a + self.biases[-1]
+
+    def value(self, z: np.ndarray) -> np.ndarray:
+        """y (out,) at one z (in,)."""
+        return self._forward(z, None)
+
+    def value_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """y (out,) and ∂y/∂z (out, in) at one z (in,)."""
+        derivs: list[np.ndarray] = []
+        y = self._forward(z, derivs)
         J = self.weights[-1]
         for W, d in zip(reversed(self.weights[:-1]), reversed(derivs)):
             J = (J * d) @ W
@@ -138,16 +150,7 @@ class NumpyDynamics:
         if x.tobytes() + u.tobytes() == self._key:
             return self._last[0].copy()
         z, _ = self.features.value_and_jacobian(x, u)
-        a = z
-        for W, b in zip(self.mlp.weights[:-1], self.mlp.biases[:-1]):
-            pre = W @ a + b
-            if self.mlp.activation == "tanh":
-                a = np.tanh(pre)
-            elif self.mlp.activation == "relu":
-                a = np.maximum(pre, 0.0)
-            else:
-                a = np.where(pre > 20.0, pre, np.log1p(np.exp(np.minimum(pre, 20.0))))
-        return self.out_mean + self.out_std * (self.mlp.weights[-1] @ a + self.mlp.biases[-1])
+        return self.out_mean + self.out_std * self.mlp.value(z)
 
 
 class NumpyPolicy:
