@@ -29,7 +29,7 @@ import numpy as np
 from solvers import ICBFProblem, ICBFSolution, Status, default_solver, get_backend
 from solvers import solve as solve_qp
 from solvers._validate import as_bound_array
-from solvers.closed_form import P_NORM_EPS
+from solvers.closed_form import closed_form
 from solvers.exceptions import ProblemError
 
 from .class_k import as_class_k
@@ -301,15 +301,13 @@ class ICBFFilter:
 
     def _closed_form(self, p: np.ndarray, q: float) -> ICBFSolution:
         t0 = time.perf_counter()
-        pp = float(p @ p)
-        if q <= 0.0:
-            v, status, msg = np.zeros_like(p), Status.SOLVED, ""
-        elif pp <= P_NORM_EPS:
-            v, status = np.zeros_like(p), Status.INFEASIBLE
+        v, infeasible = closed_form(p, q, return_info=True)
+        if infeasible:
+            status = Status.INFEASIBLE
             msg = "‖p‖ ≈ 0 and q > 0: no v satisfies the row; fallback v = 0"
         else:
-            v, status, msg = p * (q / pp), Status.SOLVED, ""
-        active = (0,) if (q > 0.0 and status is Status.SOLVED) else ()
+            status, msg = Status.SOLVED, ""
+        active = (0,) if (q > 0.0 and not infeasible) else ()
         return ICBFSolution(
             v,
             np.zeros(1),

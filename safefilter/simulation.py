@@ -130,6 +130,16 @@ def simulate(
     )
 
 
+def _weight_matrix(name: str, value: Any, dim: int) -> np.ndarray:
+    """A scalar w means w·I; a (dim, dim) array is used as it is."""
+    w = np.asarray(value, dtype=float)
+    if w.ndim == 0:
+        return float(w) * np.eye(dim)
+    if w.shape != (dim, dim):
+        raise ProblemError(f"{name} must be a scalar or have shape ({dim}, {dim}), got {w.shape}")
+    return w
+
+
 def trajectory_metrics(
     system: Any,
     traj: Trajectory,
@@ -139,14 +149,8 @@ def trajectory_metrics(
 ) -> Metrics:
     """Metrics of one trajectory; Q defaults to I, R to 0.1·I (DESIGN §5)."""
     n, m = system.state_dim, system.input_dim
-    Qm = (
-        np.eye(n)
-        if Q is None
-        else np.broadcast_to(np.asarray(Q, dtype=float), (n, n))
-        if np.ndim(Q) == 2
-        else float(Q) * np.eye(n)
-    )
-    Rm = np.asarray(R, dtype=float) * np.eye(m) if np.ndim(R) == 0 else np.asarray(R, dtype=float)
+    Qm = _weight_matrix("Q", 1.0 if Q is None else Q, n)
+    Rm = _weight_matrix("R", R, m)
     end = traj.reached_step if traj.reached_step is not None else len(traj.inputs)
     xs, us = traj.states[:end], traj.inputs[:end]
     cost = float(np.einsum("ki,ij,kj->", xs, Qm, xs) + np.einsum("ki,ij,kj->", us, Rm, us))

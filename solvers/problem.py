@@ -155,18 +155,9 @@ class ICBFProblem:
         self._precompute()
 
     def _precompute(self) -> None:
-        d = self.__dict__
-        lo_fin, hi_fin = np.isfinite(self.lower), np.isfinite(self.upper)
-        d["soft_index"] = np.flatnonzero(self.soft)
-        d["has_bounds"] = bool(lo_fin.any() or hi_fin.any())
-        d["bounds_empty"] = bool(np.any(self.lower > self.upper))
-        d["structure"] = (
-            int(self.p.shape[0]),
-            int(self.p.shape[1]),
-            tuple(self.soft.tolist()),
-            tuple(lo_fin.tolist()),
-            tuple(hi_fin.tolist()),
-        )
+        # Evaluate the cached derived data now, so a solve (the hot path) only reads them.
+        for name in ("soft_index", "has_bounds", "bounds_empty", "structure"):
+            getattr(self, name)
 
     # ------------------------------------------------------------------ sizes
     @property
