@@ -183,7 +183,6 @@ def evaluate_controllers(
         makers["oracle (true F, analytic h, nominal)"] = lambda: _oracle(system, nominal, preset)
     except Exception:  # a system without a hand-written nominal law
         pass
-    radius = system.input_set.radius
     results: dict[str, Any] = {}
     trajectories: dict[str, list[Any]] = {}
     for name, make in makers.items():
@@ -199,10 +198,7 @@ def evaluate_controllers(
                 goal_tolerance=ev.goal_tolerance,
             )
             met = trajectory_metrics(system, traj)
-            norms = np.linalg.norm(traj.inputs - system.input_set.center, axis=-1)
-            rows.append(
-                (met, int(np.sum(norms > radius + 1e-9)), bool(np.isfinite(traj.states).all()))
-            )
+            rows.append((met, met.input_violations, bool(np.isfinite(traj.states).all())))
             trajs.append(traj)
         mets = [r[0] for r in rows]
         success = [m.success for m in mets]
