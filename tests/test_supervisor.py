@@ -55,7 +55,7 @@ def test_shifted_policy_equals_goal_replacement_for_translation_invariant_law() 
 
 
 def test_escape_subgoal_is_rotated_goal_direction_at_the_set_distance() -> None:
-    veh, _, policy, sup = _supervised(look_ahead=False, angle=math.radians(135.0))
+    veh, _, policy, sup = _supervised(side="away", angle=math.radians(135.0))
     p = np.array([0.4, 0.55, math.pi])  # east of the obstacle at (0.25, 0.55)
     sub = sup._escape_goal(p)
     d = -p[:2] / np.linalg.norm(p[:2])
