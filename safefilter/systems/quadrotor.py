@@ -190,9 +190,14 @@ class Quadrotor:
     input_radius: float = 0.5
     goal: np.ndarray = field(default_factory=lambda: np.zeros(3))
     name: str = "quadrotor"
-    random_input_scale: float = 0.1
+    random_input_scale: float = 0.25
     """[choice] Random-input data use ``scale·[−1, 1]^m``: full-range normalized
     deviations tumble the airframe past the Euler singularity within a second."""
+    random_feedback: bool = True
+    """[choice] Random-input data add the noise to the go-to-goal PD law aimed at random
+    waypoints (``learning.data``). With open-loop noise (scale 0.1) the airframe drifts
+    out of the box and F_θ never sees the states the closed loop visits (measured on the
+    ``small`` run: median 10 s rollout position error 348 m)."""
     state_dim: int = 12
     input_dim: int = 4
 
