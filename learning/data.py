@@ -9,6 +9,8 @@ skips the shards already on disk and the merged file when its metadata match.
 - **D_F** ``states`` (N, K+1, n), ``inputs`` (N, K, m): the true system
   integrated with RK4 (zero-order hold, Δt) under inputs uniform in
   [−b, b]^m, drawn afresh every step; starts uniform in ``system.state_box()``.
+  Systems that cannot survive open-loop noise (the quadrotors) add it to a
+  stabilising go-to-goal law aimed at random waypoints (``random_feedback``).
 - **D_c** ``states`` (N, n), ``inputs`` (N, m), ``trajectory`` (N,), ``step`` (N,):
   closed-loop (x, u) pairs of the expert (NMPC with ``constraints="expert"``:
   goal cost only, no obstacles and no input set — they are the ICBF's job).
@@ -177,6 +179,42 @@ def label_safe(system: Any, x: np.ndarray, u: np.ndarray, settings: DataSettings
 
 
 # ----------------------------------------------------------------------------- shards
+def _exploration_feedback(
+    system: Any, settings: DataSettings, count: int, steps: int, rng: np.random.Generator
+) -> Callable[[np.ndarray, int], np.ndarray] | None:
+    """The stabilising part of D_F's inputs, or None for pure open-loop noise.
+
+    With feedback (``settings.random_feedback``, default the system's
+    ``random_feedback``), trajectory j applies ``π(x − w_j(k)) + noise``: the
+    system's go-to-goal law aimed at waypoint w_j(k), drawn uniformly over the
+    state box's positions and redrawn every ``settings.waypoint_period`` seconds.
+    π aims at the goal, so the waypoint enters as a position shift.
+    """
+    use = settings.random_feedback
+    if use is None:
+        use = bool(getattr(system, "random_feedback", False))
+    if not use:
+        return None
+    law = nominal_policy(system)
+    index = np.asarray(position_index(system))
+    box = system.state_box()
+    lo, hi = np.asarray(box.lo)[index], np.asarray(box.hi)[index]
+    hold = max(1, int(round(settings.waypoint_period / settings.dt)))
+    waypoints = rng.uniform(lo, hi, size=(count, -(-steps // hold), len(index)))
+    shift = waypoints - np.asarray(system.goal, dtype=float)
+
+    def feedback(x: np.ndarray, k: int) -> np.ndarray:
+        out = np.zeros((len(x), system.input_dim))
+        for j, xj in enumerate(x):
+            if np.all(np.isfinite(xj)):
+                xs = xj.copy()
+                xs[index] -= shift[j, k // hold]
+                out[j] = law(xs)
+        return out
+
+    return feedback
+
+
 def random_input_trajectories(
     system: Any, count: int, settings: DataSettings, rng: np.random.Generator
 ) -> dict[str, np.ndarray]:
@@ -191,7 +229,14 @@ def random_input_trajectories(
     # A system may scale the random-input range to its own input normalization
     # (the quadrotors: ±1 tumbles the airframe within a second).
     b = settings.random_input_bound * float(getattr(system, "random_input_scale", 1.0))
-    x = system.state_box().sample(count, rng)
+    feedback = _exploration_feedback(system, settings, count, steps, rng)
+    # with feedback, start where the closed loop starts (at rest): the go-to-goal law
+    # does not recover every state of the box (e.g. yawed and spinning)
+    x = (
+        system.state_box().sample(count, rng)
+        if feedback is None
+        else system.sample_initial_states(count, rng)
+    )
     inputs = rng.uniform(-b, b, size=(count, steps, m))
     states = np.empty((count, steps + 1, n))
     valid = np.ones((count, steps), dtype=bool)
@@ -199,6 +244,8 @@ def random_input_trajectories(
     alive = np.ones(count, dtype=bool)
     with np.errstate(all="ignore"):
         for k in range(steps):
+            if feedback is not None:
+                inputs[:, k] += feedback(x, k)
             nxt = rk4_step(system.dynamics, x, inputs[:, k], settings.dt)
             ok = alive & np.all(np.isfinite(nxt), axis=-1) & (np.abs(nxt).max(axis=-1) < 1e6)
             valid[:, k] = ok
@@ -512,12 +559,51 @@ def generate_data(
     return out
 
 
+_LABELLED_FIELDS = (
+    "state_pad",
+    "input_pad",
+    "near_obstacle_fraction",
+    "near_input_fraction",
+    "near_width",
+    "state_margin",
+    "input_margin",
+)
+SETTINGS_OF = {
+    "D_F": ("dt", "random_horizon", "random_input_bound", "random_feedback", "waypoint_period"),
+    "D_c": (
+        "dt",
+        "expert_horizon",
+        "expert_stop_at_goal",
+        "expert_extra_steps",
+        "expert",
+        "nmpc_horizon",
+        "nmpc_solver",
+    ),
+    "D_h": _LABELLED_FIELDS,
+    "D_h_test": (*_LABELLED_FIELDS, "test_uniform"),
+}
+"""The DataSettings fields each data set depends on (besides its size and shard size):
+a change elsewhere (e.g. more labelled samples) leaves the other data sets valid."""
+
+
+def _relevant_settings(dataset: str, settings: dict[str, Any] | None) -> dict[str, Any]:
+    """``settings`` restricted to ``SETTINGS_OF[dataset]``; a field missing from an older
+    metadata file reads as its default."""
+    defaults = DataSettings()
+    given = settings or {}
+    return {k: given.get(k, getattr(defaults, k)) for k in SETTINGS_OF[dataset]}
+
+
 def _same(old: dict[str, Any], new: dict[str, Any]) -> bool:
-    keys = ("dataset", "system", "seed", "size", "shard_size", "settings")
-    return all(
-        json.dumps(old.get(k), sort_keys=True) == json.dumps(new.get(k), sort_keys=True)
-        for k in keys
-    )
+    keys = ("dataset", "system", "seed", "size", "shard_size")
+    dataset = str(new["dataset"])
+
+    def dump(value: Any) -> str:
+        return json.dumps(value, sort_keys=True)
+
+    return all(dump(old.get(k)) == dump(new.get(k)) for k in keys) and dump(
+        _relevant_settings(dataset, old.get("settings"))
+    ) == dump(_relevant_settings(dataset, new.get("settings")))
 
 
 def _shard_ok(path: Path) -> bool:

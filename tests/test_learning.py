@@ -109,7 +109,7 @@ def test_presets_reject_unknown_names():
         paper.data.n_expert,
         paper.data.n_labelled,
         paper.data.n_labelled_test,
-    ) == (1000, 1000, 10_000, 10_000)
+    ) == (1000, 1000, 100_000, 10_000)  # D_h: 10× DESIGN §3's, see presets.py
     assert paper.data.random_horizon == 10.0 and paper.data.dt == 0.1
     assert type(paper).from_dict(json.loads(json.dumps(paper.as_dict()))) == paper
 
@@ -349,3 +349,22 @@ def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
     assert set(metrics["closed_loop"]) >= {"learned (closed_form)"}
     assert all((out / f).exists() for f in metrics["figures"])
     assert "success" in pipeline.format_table(metrics)
+
+
+def test_changing_one_data_set_leaves_the_others_on_disk(tmp_path):
+    """A data set depends only on its own settings: more labelled samples regenerate D_h
+    and keep D_F and D_c; a D_F setting regenerates D_F alone."""
+    vehicle = Vehicle()
+    paths = generate_data(tmp_path, vehicle, TINY, seed=3, workers=1, progress=False)
+    stamp = {name: path.stat().st_mtime_ns for name, path in paths.items()}
+    more = TINY.replace(data={"n_labelled": TINY.data.n_labelled + 100})
+    generate_data(tmp_path, vehicle, more, seed=3, workers=1, progress=False)
+    changed = {n for n, p in paths.items() if p.stat().st_mtime_ns != stamp[n]}
+    assert changed == {"D_h"}
+    assert len(load_dataset(paths["D_h"])["safe"]) == TINY.data.n_labelled + 100
+    stamp = {name: path.stat().st_mtime_ns for name, path in paths.items()}
+    longer = more.replace(data={"random_horizon": 3.0})
+    generate_data(tmp_path, vehicle, longer, seed=3, workers=1, progress=False)
+    changed = {n for n, p in paths.items() if p.stat().st_mtime_ns != stamp[n]}
+    assert changed == {"D_F"}
+    assert load_dataset(paths["D_F"])["inputs"].shape[1] == 30
