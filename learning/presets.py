@@ -42,6 +42,11 @@ class DataSettings:
     """D_F: length T of each random-input trajectory (s)."""
     random_input_bound: float = 1.0
     """D_F: inputs are uniform in [−bound, bound]^m, held over each Δt."""
+    random_feedback: bool | None = None
+    """D_F: add the noise to the system's go-to-goal law aimed at random waypoints
+    (None: the system's ``random_feedback``, True on the quadrotors)."""
+    waypoint_period: float = 3.0
+    """D_F with feedback: a trajectory's waypoint is redrawn every this many seconds."""
     n_expert: int = 1000
     """D_c: number of expert (NMPC) trajectories."""
     expert_horizon: float = 10.0
@@ -83,7 +88,14 @@ class DataSettings:
     """Trajectories (D_F, D_c) or 10·shard_size samples (D_h) per shard."""
 
     def __post_init__(self) -> None:
-        for name in ("dt", "random_horizon", "random_input_bound", "expert_horizon", "near_width"):
+        for name in (
+            "dt",
+            "random_horizon",
+            "random_input_bound",
+            "expert_horizon",
+            "near_width",
+            "waypoint_period",
+        ):
             _positive(name, getattr(self, name))
         for name in (
             "n_random",
@@ -146,6 +158,11 @@ class TrainSettings:
     plateau with a thin wall at the obstacle and the learned filter collides."""
     barrier_alpha: float = 5.0
     """α of the structured target's obstacle rows (1/s)."""
+    barrier_beta: float = 15.0
+    """β of the structured target's soft minimum over its rows."""
+    barrier_shaping_clip: float | None = None
+    """The structured target is clipped to ±this (None: not clipped): h_θ only needs
+    the target's shape near the boundary, not its growth far from the obstacles."""
     barrier_inflate: float = 0.03
     """Obstacle inflation of the structured target (m): a margin for the fit error of h_θ."""
     patience: int = 30
@@ -292,17 +309,20 @@ PRESETS: dict[str, Preset] = {
         ),
         evaluation=EvalSettings(n_starts=20, n_rollouts=20),
     ),
-    # DESIGN §3's sizes.
+    # DESIGN §3's sizes, except D_h: [choice] 100,000 labelled samples instead of
+    # 10,000. Measured on the vehicle (paper loss, same F_θ and π_θ): 10,000 samples
+    # give h_θ 97.5% held-out sign accuracy (98.2% after 1,500 epochs: it overfits
+    # from epoch ~170), 100,000 give 99.5%, the learning issue's target.
     "paper": Preset(
         name="paper",
-        data=DataSettings(),
+        data=DataSettings(n_labelled=100_000),
         train=TrainSettings(
             dynamics_epochs=60,
             dynamics_batch=1024,
             rollout_steps=0,
             policy_epochs=200,
-            barrier_epochs=400,
-            patience=40,
+            barrier_epochs=300,
+            patience=60,
         ),
         evaluation=EvalSettings(),
     ),

@@ -386,7 +386,10 @@ def train_barrier(
     F_θ and φ are evaluated once per sample (they are fixed while h_θ learns).
     ``margin`` δ is the classification margin in units of h. ``shaping``, a
     ``target(x, u, f) -> (N,)`` (``learning.shaping.structured_target``), adds
-    ``settings.barrier_shaping · mean((h_θ − target)²)``.
+    ``settings.barrier_shaping · mean((h_θ − clip(target))²)``; safe pairs with a
+    negative target (doomed: moving into an obstacle faster than they can stop) then
+    take no hinge term, so the learned zero level set may bend inside the labels' safe
+    set as an ICBF's must.
     """
     device = select_device(device)
     states, inputs = np.asarray(data["states"]), np.asarray(data["inputs"])
@@ -414,15 +417,18 @@ def train_barrier(
             f_phi.append(phi_fn(x_all[i : i + 8192], u_all[i : i + 8192]))
     phi_all = torch.cat(f_phi)
     target_all = None
-    hinge_safe = safe_all
+    hinge = torch.ones_like(safe_all)
     if shaping is not None and settings.barrier_shaping > 0:
         with torch.no_grad():
             target_all = shaping(x_all, u_all, f_all)
-            # Unsafe pairs must end below zero whatever the target says; safe pairs
+            # Unsafe pairs must end below zero whatever the target says. Safe pairs
             # whose target is negative (heading into an obstacle too fast to stop:
-            # safe now, doomed soon) are left to the target, not pushed above zero.
+            # safe now, doomed soon) are left to the target alone: neither hinge.
             target_all = torch.where(safe_all, target_all, torch.clamp(target_all, max=-margin))
-            hinge_safe = safe_all & (target_all > 2.0 * margin)
+            hinge = ~safe_all | (target_all > 0)
+            clip = settings.barrier_shaping_clip
+            if clip is not None:
+                target_all = target_all.clamp(-clip, clip)
     tr = torch.as_tensor(train_idx, device=device)
     va = torch.as_tensor(val_idx, device=device)
     seed_everything(seed + 2)
@@ -435,7 +441,9 @@ def train_barrier(
     model.fit_normalization(x_all[tr], u_all[tr])
 
     def loss_on(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        f_b, phi_b, s_b = f_all[idx], phi_all[idx], hinge_safe[idx]
+        x_b, u_b = x_all[idx], u_all[idx]
+        keep = hinge[idx]
+        f_b, phi_b, s_b = f_all[idx][keep], phi_all[idx][keep], safe_all[idx][keep]
         captured: dict[str, torch.Tensor] = {}
 
         def h_fn(xx: torch.Tensor, uu: torch.Tensor) -> torch.Tensor:
@@ -444,8 +452,8 @@ def train_barrier(
 
         loss, parts = barrier_loss(
             h_fn,
-            x_all[idx],
-            u_all[idx],
+            x_b[keep],
+            u_b[keep],
             s_b,
             lambda *_: f_b,
             lambda *_: phi_b,
@@ -460,12 +468,15 @@ def train_barrier(
             torch.relu(h + margin) * (1 - sf)
         ).sum() / (1 - sf).sum().clamp(min=1.0)
         parts["margin"] = float(margin_term.detach())
-        parts["accuracy"] = float(((h > 0) == safe_all[idx]).float().mean())
         total = loss + margin_term
         if target_all is not None:
-            shape_term = ((h - target_all[idx]) ** 2).mean()
+            h_all = model(x_b, u_b)
+            shape_term = ((h_all - target_all[idx]) ** 2).mean()
             parts["shaping"] = float(shape_term.detach())
             total = total + settings.barrier_shaping * shape_term
+        else:
+            h_all = h
+        parts["accuracy"] = float(((h_all > 0) == safe_all[idx]).float().mean())
         return total, parts
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
@@ -559,7 +570,9 @@ def train_all(
             seed,
             dev,
             progress,
-            shaping=structured_target(system, alpha=ts.barrier_alpha, inflate=ts.barrier_inflate)
+            shaping=structured_target(
+                system, alpha=ts.barrier_alpha, beta=ts.barrier_beta, inflate=ts.barrier_inflate
+            )
             if ts.barrier_shaping > 0
             else None,
         )
