@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from .outcomes import OUTCOMES, classify_outcome, count_outcomes
 from .simulation import simulate, trajectory_metrics
 from .systems.base import position_index
 
@@ -74,7 +75,9 @@ def _record(
         if len(traj.inputs)
         else 0.0
     )
-    met["positions"] = np.round(system.position(traj.states), 5).tolist()
+    positions = system.position(traj.states)
+    met["outcome"] = classify_outcome(system, positions, bool(met["success"]), dt)
+    met["positions"] = np.round(positions, 5).tolist()
     return met
 
 
@@ -160,6 +163,7 @@ def summarize(
             "plant_time_mean_s": float(np.mean([r["plant_time"] for r in recs])),
             "fallback_steps": int(sum(r["fallbacks"] for r in recs)),
             "non_finite": int(sum(not r["finite"] for r in recs)),
+            "outcomes": count_outcomes([r.get("outcome", "unclassified") for r in recs]),
         }
         if ref is not None:
             both = ok & np.array([r["success"] for r in ref])
@@ -216,13 +220,35 @@ def to_markdown(
     return "\n".join(lines)
 
 
+def outcomes_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """One row per method: how many trajectories ended in each class of
+    ``safefilter.outcomes`` (collision first: a collision that later reaches the goal
+    counts as a collision)."""
+    extra = sorted({k for r in rows for k in r.get("outcomes", {})} - set(OUTCOMES))
+    names = [*OUTCOMES, *extra]
+    lines = ["| method | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
+    for r in rows:
+        counts = r.get("outcomes", {})
+        lines.append(
+            f"| {r['method']} | " + " | ".join(str(counts.get(n, 0)) for n in names) + " |"
+        )
+    return "\n".join(lines)
+
+
+def _flat(row: dict[str, Any]) -> dict[str, Any]:
+    out = {k: v for k, v in row.items() if k != "outcomes"}
+    out.update({f"outcome_{k}": v for k, v in row.get("outcomes", {}).items()})
+    return out
+
+
 def to_csv(rows: Sequence[dict[str, Any]]) -> str:
-    """All summary columns as CSV."""
+    """All summary columns as CSV (outcome counts as ``outcome_<class>``)."""
+    flat = [_flat(r) for r in rows]
     buf = io.StringIO()
-    keys = sorted({k for r in rows for k in r}, key=lambda k: (k != "method", k))
+    keys = sorted({k for r in flat for k in r}, key=lambda k: (k != "method", k))
     w = csv.DictWriter(buf, fieldnames=keys)
     w.writeheader()
-    for r in rows:
+    for r in flat:
         w.writerow(r)
     return buf.getvalue()
 
@@ -281,7 +307,75 @@ def write_figures(
     ax.grid(alpha=0.3)
     paths.append(save_figure(fig, out_dir / "time_vs_cost.png"))
     plt.close(fig)
+    failures = write_failure_figure(system, records, out_dir)
+    if failures is not None:
+        paths.append(failures)
     return paths
+
+
+_OUTCOME_COLORS = {
+    "collision": "tab:red",
+    "deadlock": "tab:orange",
+    "stall": "tab:purple",
+    "time-out": "tab:blue",
+    "diverged": "tab:gray",
+}
+
+
+def write_failure_figure(
+    system: Any, records: dict[str, list[dict[str, Any]]], out_dir: Path, max_methods: int = 9
+) -> Path | None:
+    """failures.png: per method with failures (up to ``max_methods``), every failed
+    trajectory in the X–Y projection, coloured by its outcome class; None if no method
+    failed. The picture of each failure's cause that the benchmark issue asks for."""
+    failed = {
+        m: [r for r in recs if r.get("outcome", "success") not in ("success", "unclassified")]
+        for m, recs in records.items()
+    }
+    failed = {m: f for m, f in failed.items() if f}
+    if not failed:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from .plotting import save_figure
+
+    methods = list(failed)[:max_methods]
+    cols = min(3, len(methods))
+    rows_n = -(-len(methods) // cols)
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 4.0 * rows_n), squeeze=False)
+    box = system.state_box()
+    index = np.asarray(position_index(system)[:2])
+    lo, hi = box.lo[index] - 0.1, box.hi[index] + 0.1
+    for ax, method in zip(axes.flat, methods):
+        for c, r in zip(system.obstacles.centers, system.obstacles.radii):
+            ax.add_patch(plt.Circle(c[:2], r, color="tab:red", alpha=0.25, lw=0))
+        counts: dict[str, int] = {}
+        for rec in failed[method]:
+            pos = np.asarray(rec["positions"], dtype=float)
+            kind = rec["outcome"]
+            counts[kind] = counts.get(kind, 0) + 1
+            ax.plot(pos[:, 0], pos[:, 1], lw=0.8, alpha=0.7, color=_OUTCOME_COLORS.get(kind, "k"))
+            ax.plot(pos[-1, 0], pos[-1, 1], ".", ms=4, color=_OUTCOME_COLORS.get(kind, "k"))
+        ax.plot(*np.asarray(system.goal)[:2], "*", ms=12, color="tab:green")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        summary = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+        ax.set_title(f"{method}: {summary}", fontsize=8)
+    for ax in list(axes.flat)[len(methods) :]:
+        ax.axis("off")
+    handles = [Line2D([], [], color=c, label=k) for k, c in _OUTCOME_COLORS.items()]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
+    fig.suptitle(f"{system.name}: failed trajectories by outcome (X–Y projection)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.96))
+    path = save_figure(fig, out_dir / "failures.png")
+    plt.close(fig)
+    return path
 
 
 def write_report(
@@ -301,6 +395,12 @@ def write_report(
         f"Command: `{command}`",
         "",
         to_markdown(rows, system.name, reference, paper_names),
+        "",
+        "Outcome of every trajectory (`safefilter.outcomes`: deadlock = stopped with an "
+        "obstacle within 0.1 m; stall = stopped elsewhere; time-out = still moving at T; "
+        "diverged = left the state box by 0.5 m or non-finite):",
+        "",
+        outcomes_markdown(rows),
         "",
     ]
     md += [f"- {n}" for n in notes]
