@@ -217,6 +217,11 @@ class NumpyBarrier:
         g = self.scale * (Jy @ Jz)
         return BarrierRows(self.scale * y, g[:, : self.n], g[:, self.n :])
 
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """h (1,) alone (one forward pass, no Jacobian): the filter's barrier guard."""
+        z, _ = self.features.value_and_jacobian(_as_float(x), _as_float(u))
+        return self.scale * self.mlp.value(z)
+
 
 class NumpyStructuredBarrier:
     """``learning.shaping.StructuredBarrier`` in numpy, as one row per obstacle plus the
@@ -254,3 +259,17 @@ class NumpyStructuredBarrier:
 
             return soft_min(rows, self.beta)
         return rows
+
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The rows' values alone (F_θ's value, no Jacobian): the filter's barrier guard."""
+        x, u = _as_float(x), _as_float(u)
+        f = self.dynamics(x, u)
+        d = x[self.index] - self.centers
+        h = 2.0 * d @ f[self.index] + self.alpha * ((d * d).sum(1) - self.radii**2)
+        e = u - self.u_center
+        h = np.append(h, self.r_u**2 - e @ e)
+        if self.soft_min:
+            from safefilter.icbf import soft_min_value
+
+            return np.array([soft_min_value(h, self.beta)])
+        return h

@@ -181,6 +181,7 @@ def filter_from_run(
         "gamma": gamma,
         "gain": run.gain,
         "input_set": run.system.input_set,  # U is known: guard the discrete step
+        "barrier_guard": True,  # and keep each input step inside {h(x, ·) ≥ 0}
         **filter_options,
     }
     return filter_from_modules(

@@ -35,12 +35,12 @@ from .data import (
     make_system,
     nominal_policy,
     package_version,
-    random_input_trajectories,
     rng_for,
+    rng_seed,
     system_from_spec,
     system_spec,
 )
-from .figures import figure_barrier, figure_closed_loop, figure_rollouts, rollout_dynamics
+from .figures import figure_barrier, figure_closed_loop, figure_rollouts, model_rollouts
 from .learned_filter import filter_from_run
 from .presets import Preset, get_preset
 from .training import sign_accuracy, train_all
@@ -118,14 +118,18 @@ def train_step(
 
 
 def rollout_errors(run: LearnedRun, preset: Preset, seed: int) -> dict[str, Any]:
-    """F_θ's open-loop position error over held-out random-input trajectories."""
+    """F_θ's position error over held-out random-input trajectories (``model_rollouts``:
+    open loop for the vehicle, closed through the exploration law for the quadrotors)."""
     settings = preset.data
-    data = random_input_trajectories(
-        run.system, preset.evaluation.n_rollouts, settings, rng_for(seed, "D_F_test", 0)
+    data, pred = model_rollouts(
+        run.system,
+        run.dynamics,
+        preset.evaluation.n_rollouts,
+        settings,
+        rng_seed(seed, "D_F_test", 0),
     )
     keep = data["valid"].all(axis=1)
-    states, inputs = data["states"][keep], data["inputs"][keep]
-    pred = rollout_dynamics(run.dynamics, states[:, 0], inputs, settings.dt)
+    states, pred = data["states"][keep], pred[keep]
     err = np.linalg.norm(run.system.position(pred) - run.system.position(states), axis=-1)
     return {
         "trajectories": int(len(states)),
@@ -152,6 +156,7 @@ def _oracle(system: Any, policy: Any, preset: Preset) -> ICBFFilter:
         gamma=ev.oracle_gamma,
         mode="qp",
         input_set=system.input_set,
+        barrier_guard=True,
     )
 
 

@@ -50,7 +50,8 @@ class FilterResult:
     barrier rows at (x, u) (≥ 0 safe); ``p`` (k', m) and ``q`` (k',) the QP rows
     (k' = 1 after the soft-min); ``phi`` (m,); ``solution`` the solver's record;
     ``compute_time`` seconds for the whole step; ``guarded`` True when the input-set
-    guard shortened the step (see ICBFFilter's ``input_set``).
+    guard or the barrier guard shortened the step (see ICBFFilter's ``input_set`` and
+    ``barrier_guard``).
     """
 
     u_next: np.ndarray
@@ -109,6 +110,16 @@ class ICBFFilter:
         end on ∂U, and the result says ``guarded``. [choice] The ICBF condition is
         a continuous-time statement; with a large φ (a policy that changes fast)
         one Δt step can overshoot U even though ḣ ≥ −γ(h) holds at the start.
+    barrier_guard : bool
+        When True, a step whose new input leaves the barrier's safe set at the current
+        state, ``min_i h_i(x, u_next) < min(0, min_i h_i(x, u))``, is shortened along the
+        same direction (bisection) to the largest fraction that does not, and the
+        result says ``guarded``. [choice] For an ICBF h(x, u) the input is part of the
+        state; a nominal that jumps (a supervisor switching its goal) moves u by Δt·φ in
+        one step, beyond what the linearised condition saw (measured: the learned
+        structured filter with the supervisor touched an obstacle on 2 of 100 vehicle
+        starts without it). Costs one barrier evaluation per step: ``barrier.values(x,
+        u) -> (k,)`` where the barrier has it (values only), else ``barrier.rows``.
     """
 
     def __init__(
@@ -132,6 +143,7 @@ class ICBFFilter:
         beta: float = 15.0,
         solver_options: dict[str, Any] | None = None,
         input_set: Any = None,
+        barrier_guard: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ProblemError(f"mode must be one of {MODES}, got {mode!r}")
@@ -169,6 +181,7 @@ class ICBFFilter:
         self.slack_mode = slack_mode
         self.solver_options = dict(solver_options or {})
         self.input_set = input_set
+        self.barrier_guard = bool(barrier_guard)
         if input_set is not None:
             self._u_center = np.asarray(input_set.center, dtype=float)
             self._u_radius = float(input_set.radius)
@@ -281,6 +294,9 @@ class ICBFFilter:
         guarded = False
         if self.input_set is not None:
             u_next, guarded = self._guard(u, u_next)
+        if self.barrier_guard:
+            u_next, shortened = self._barrier_guard(x, u, u_next, rows.h)
+            guarded = guarded or shortened
         elapsed = time.perf_counter() - start
         return u_next, FilterResult(u_next, v, rows.h, p, q, phi, sol, elapsed, guarded)
 
@@ -298,6 +314,38 @@ class ICBFFilter:
             return c + d * (r / math.sqrt(float(d @ d))), True
         s = (-b + math.sqrt(b * b - 4.0 * a * cc)) / (2.0 * a)
         return u + min(max(s, 0.0), 1.0) * step, True
+
+    def _barrier_guard(
+        self, x: np.ndarray, u: np.ndarray, u_next: np.ndarray, h_now: np.ndarray
+    ) -> tuple[np.ndarray, bool]:
+        """Shorten ``u → u + s(u_next − u)`` (bisection on s ∈ [0, 1]) so that
+        ``min_i h_i(x, ·) ≥ min(0, min_i h_i(x, u))``: the step may not carry the input
+        out of the barrier's safe set at the current state (or deeper, if already out)."""
+        threshold = min(0.0, float(np.min(h_now)))
+
+        values = getattr(self.barrier, "values", None)
+
+        def ok(candidate: np.ndarray) -> bool:
+            h = np.asarray(
+                values(x, candidate) if values is not None else self.barrier.rows(x, candidate).h,
+                dtype=float,
+            )
+            return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= threshold
+
+        if ok(u_next):
+            return u_next, False
+        step, lo, hi = u_next - u, 0.0, 1.0
+        for _ in range(self.GUARD_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            if ok(u + mid * step):
+                lo = mid
+            else:
+                hi = mid
+        return u + lo * step, True
+
+    GUARD_BISECTIONS = 12
+    """Bisection steps of the barrier guard (the step is kept to within 2⁻¹² of the largest
+    safe fraction)."""
 
     def _closed_form(self, p: np.ndarray, q: float) -> ICBFSolution:
         t0 = time.perf_counter()

@@ -30,6 +30,13 @@ def p_q(
     return p, q
 
 
+def soft_min_value(h: np.ndarray, beta: float) -> float:
+    """``−(1/β) log Σ exp(−β h_i)`` of a (k,) array (``soft_min`` without gradients)."""
+    a = [-beta * hi for hi in np.asarray(h, dtype=float).reshape(-1).tolist()]
+    amax = max(a)
+    return -(amax + math.log(sum(math.exp(ai - amax) for ai in a))) / beta
+
+
 def soft_min(rows: BarrierRows, beta: float) -> BarrierRows:
     """Smooth minimum ``h = −(1/β) log Σ exp(−β h_i)`` of k rows, with its gradient.
 

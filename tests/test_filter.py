@@ -305,3 +305,46 @@ def test_input_set_guard_keeps_u_in_the_ball_and_says_so() -> None:
     )
     _, res = free.step(np.array([0.9, 0.9, 0.0]), np.zeros(2))
     assert not res.guarded
+
+
+def test_barrier_guard_keeps_the_new_input_in_the_safe_set_and_says_so() -> None:
+    """A hard reversal next to an obstacle behind the car, with γ₀Δt = 3 (the linearised
+    condition then allows h to fall by 3h in one step), takes (x, u_next) out of
+    {h ≥ 0} in one Euler step; the guard shortens the step to the boundary, along the
+    same direction, and leaves safe steps alone."""
+    veh = sf.Vehicle()
+    barrier = veh.analytic_barrier(alpha=5.0)
+    c, r = veh.obstacles.centers[1], float(veh.obstacles.radii[1])
+    x = np.array([c[0], c[1] + r + 0.02, np.pi / 2])  # obstacle 2 cm behind, facing away
+
+    class Reverse:
+        policy = sf.VehicleGoToGoal()
+
+        def __call__(self, x, u, f=None):
+            return np.array([-4.0, 0.0])  # Δt·φ = −0.4 m/s in one step
+
+    def make(guard: bool) -> sf.ICBFFilter:
+        return sf.ICBFFilter(
+            veh.dynamics,
+            barrier,
+            Reverse(),
+            dt=0.1,
+            gamma=30.0,
+            mode="closed_form",
+            barrier_guard=guard,
+        )
+
+    u = np.zeros(2)
+    assert float(np.min(barrier.rows(x, u).h)) > 0
+    unguarded, res0 = make(False).step(x, u)
+    assert float(np.min(barrier.rows(x, unguarded).h)) < 0 and not res0.guarded
+    u_next, res = make(True).step(x, u)
+    h_next = float(np.min(barrier.rows(x, u_next).h))
+    assert res.guarded and -1e-9 <= h_next < 1e-3  # on the boundary, from inside
+    assert np.allclose(np.cross(u_next - u, unguarded - u), 0.0, atol=1e-12)
+    assert 0 < np.linalg.norm(u_next - u) < np.linalg.norm(unguarded - u)
+    calm = sf.ICBFFilter(
+        veh.dynamics, barrier, veh.tracking_law(), dt=0.1, gamma=5.0, barrier_guard=True
+    )
+    _, res = calm.step(np.array([0.9, 0.9, 0.0]), np.zeros(2))
+    assert not res.guarded

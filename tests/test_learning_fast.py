@@ -50,6 +50,7 @@ def test_numpy_adapters_match_torch_values_and_jacobians(activation: str) -> Non
         assert np.allclose(npol.jacobian(x), tp.jacobian(x), atol=1e-8)
         a, b = nb.rows(x, u), tb.rows(x, u)
         assert np.allclose(a.h, b.h, atol=1e-10)
+        assert np.array_equal(nb.values(x, u), a.h)  # the guard's value-only path
         assert np.allclose(a.dh_dx, b.dh_dx, atol=1e-8)
         assert np.allclose(a.dh_du, b.dh_du, atol=1e-8)
         _, J = nd.value_and_jacobian(x, u)
@@ -77,3 +78,5 @@ def test_numpy_structured_barrier_matches_torch_soft_min_and_rows() -> None:
         rows = multi.rows(x, u)
         assert rows.h.shape == (veh.obstacles.count + 1,)
         assert np.isclose(sf.soft_min(rows, 15.0).h[0], a.h[0])
+        np.testing.assert_allclose(multi.values(x, u), rows.h, atol=1e-12)
+        np.testing.assert_allclose(fast.values(x, u), a.h, atol=1e-12)
