@@ -52,6 +52,7 @@ __all__ = [
     "position_indices",
     "nominal_policy",
     "rng_for",
+    "rng_seed",
     "random_input_trajectories",
     "expert_trajectories",
     "labelled_samples",
@@ -83,9 +84,14 @@ def package_version() -> str:
     return __version__
 
 
+def rng_seed(seed: int, stream: str, *index: int) -> np.random.SeedSequence:
+    """The seed of one purpose (``STREAMS``) and shard; ``rng_for`` makes its generator."""
+    return np.random.SeedSequence([int(seed), STREAMS[stream], *index])
+
+
 def rng_for(seed: int, stream: str, *index: int) -> np.random.Generator:
     """The generator of one purpose (``STREAMS``) and shard: independent streams per seed."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), STREAMS[stream], *index]))
+    return np.random.default_rng(rng_seed(seed, stream, *index))
 
 
 # ----------------------------------------------------------------------------- systems
@@ -216,13 +222,21 @@ def _exploration_feedback(
 
 
 def random_input_trajectories(
-    system: Any, count: int, settings: DataSettings, rng: np.random.Generator
+    system: Any,
+    count: int,
+    settings: DataSettings,
+    rng: np.random.Generator,
+    step: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """``count`` random-input trajectories: states (count, K+1, n), inputs (count, K, m).
 
     A trajectory that leaves the reals (a model singularity) is cut where it
     does and padded with its last finite state and zero inputs; ``valid``
-    (count, K) marks the steps that are real transitions.
+    (count, K) marks the steps that are real transitions. ``step(x (N,n), u (N,m))``
+    is the transition over Δt (default: RK4 of the true system); with a learned
+    model's step and a generator of the same seed, the same starts, noise and
+    waypoints give that model's prediction, in closed loop where the exploration
+    has feedback.
     """
     steps = int(round(settings.random_horizon / settings.dt))
     n, m = system.state_dim, system.input_dim
@@ -246,7 +260,11 @@ def random_input_trajectories(
         for k in range(steps):
             if feedback is not None:
                 inputs[:, k] += feedback(x, k)
-            nxt = rk4_step(system.dynamics, x, inputs[:, k], settings.dt)
+            nxt = (
+                rk4_step(system.dynamics, x, inputs[:, k], settings.dt)
+                if step is None
+                else np.asarray(step(x, inputs[:, k]), dtype=float)
+            )
             ok = alive & np.all(np.isfinite(nxt), axis=-1) & (np.abs(nxt).max(axis=-1) < 1e6)
             valid[:, k] = ok
             alive = ok

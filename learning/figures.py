@@ -17,11 +17,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from .data import position_indices, random_input_trajectories, rng_for
+from .data import position_indices, random_input_trajectories, rng_seed
 from .losses import rk4_torch
 from .presets import DataSettings
 
-__all__ = ["rollout_dynamics", "figure_rollouts", "figure_barrier", "figure_closed_loop"]
+__all__ = [
+    "rollout_dynamics",
+    "model_rollouts",
+    "figure_rollouts",
+    "figure_barrier",
+    "figure_closed_loop",
+]
 
 
 def _plt() -> Any:
@@ -45,13 +51,37 @@ def rollout_dynamics(dynamics: Any, x0: np.ndarray, inputs: np.ndarray, dt: floa
     return torch.stack(out, dim=1).double().numpy()
 
 
+def model_rollouts(
+    system: Any, dynamics: Any, count: int, settings: DataSettings, rng_seed: Any
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Held-out random-input trajectories of the true system and F_θ's prediction of them.
+
+    Both are generated from ``np.random.default_rng(rng_seed)``: the same starts, noise
+    and (where the exploration has feedback) waypoints; F_θ's trajectory closes the
+    exploration's feedback on its own state, so for the quadrotors, which cannot be
+    replayed open loop, the error is the closed-loop prediction error. Returns the true
+    data (``states``, ``inputs``, ``valid``) and the predicted states (N, K+1, n).
+    """
+    true = random_input_trajectories(system, count, settings, np.random.default_rng(rng_seed))
+
+    def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            xt = torch.as_tensor(x, dtype=torch.float32)
+            ut = torch.as_tensor(u, dtype=torch.float32)
+            return rk4_torch(dynamics, xt, ut, settings.dt).double().numpy()
+
+    pred = random_input_trajectories(
+        system, count, settings, np.random.default_rng(rng_seed), step=step
+    )
+    return true, pred["states"]
+
+
 def figure_rollouts(
     system: Any, dynamics: Any, settings: DataSettings, path: Path, seed: int = 0, count: int = 4
 ) -> Path:
     """Fig. 2: true vs F_θ rollouts of ``settings.random_horizon`` s from seeded starts."""
     plt = _plt()
-    data = random_input_trajectories(system, count, settings, rng_for(seed, "D_F_test", 99))
-    pred = rollout_dynamics(dynamics, data["states"][:, 0], data["inputs"], settings.dt)
+    data, pred = model_rollouts(system, dynamics, count, settings, rng_seed(seed, "D_F_test", 99))
     true_p = system.position(data["states"])
     pred_p = system.position(pred)
     t = settings.dt * np.arange(true_p.shape[1])

@@ -368,3 +368,30 @@ def test_changing_one_data_set_leaves_the_others_on_disk(tmp_path):
     changed = {n for n, p in paths.items() if p.stat().st_mtime_ns != stamp[n]}
     assert changed == {"D_F"}
     assert load_dataset(paths["D_F"])["inputs"].shape[1] == 30
+
+
+def test_model_rollouts_open_loop_replay_and_closed_loop_with_a_perfect_model():
+    """Without exploration feedback the prediction is the open-loop replay of the recorded
+    inputs; with feedback (closed on the model's own state) a perfect model reproduces the
+    true trajectories, so the error measures the model, not the instability."""
+    import dataclasses
+
+    from learning.figures import model_rollouts, rollout_dynamics
+
+    vehicle = Vehicle()
+    settings = TINY.data
+    true, pred = model_rollouts(vehicle, VehicleTorch(), 4, settings, 11)
+    replay = rollout_dynamics(VehicleTorch(), true["states"][:, 0], true["inputs"], settings.dt)
+    np.testing.assert_allclose(pred, replay, atol=1e-6)
+    np.testing.assert_allclose(pred, true["states"], atol=1e-4)  # float32 vs float64
+    closed = dataclasses.replace(settings, random_feedback=True)
+    true_fb, pred_fb = model_rollouts(vehicle, VehicleTorch(), 4, closed, 11)
+    assert not np.allclose(true_fb["inputs"], true["inputs"])  # the feedback acts
+    np.testing.assert_allclose(pred_fb, true_fb["states"], atol=1e-4)
+
+    class Slower(VehicleTorch):
+        def forward(self, x, u):
+            return 0.8 * super().forward(x, u)
+
+    _, wrong = model_rollouts(vehicle, Slower(), 4, closed, 11)
+    assert np.abs(wrong - true_fb["states"]).max() > 1e-2
