@@ -14,6 +14,7 @@ import json
 import math
 import os
 import tempfile
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -68,6 +69,7 @@ def _record(
         controller.reset()
     traj = simulate(system, controller, x0, horizon=horizon, dt=dt, goal_tolerance=goal_tolerance)
     met = trajectory_metrics(system, traj).as_dict()
+    met["x0"] = np.asarray(x0, dtype=float).tolist()
     met["steps"] = len(traj.inputs)
     met["finite"] = bool(np.isfinite(traj.states).all())
     met["max_input_norm"] = (
@@ -98,15 +100,24 @@ def run_method(
     goal_tolerance: float = 0.05,
     workers: int = 1,
     progress: bool = True,
+    config: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``method`` from every start; records already in ``out_dir`` are reused.
 
     ``builder(method) -> (system, controller)`` must be picklable for
     ``workers > 1`` (a module-level function). Records go to
-    ``out_dir/<method>/start_<i>.json``, written atomically.
+    ``out_dir/<method>/start_<i>.json``, written atomically. ``config`` (JSON-able:
+    the layout, seed, horizon, a fingerprint of the trained run, ...) is stored in
+    ``out_dir/<method>/config.json``; records made under another config are stale
+    and are deleted (with a warning) instead of being reused.
     """
     folder = Path(out_dir) / method
-    todo = [i for i in range(len(starts)) if not (folder / f"start_{i:04d}.json").exists()]
+    _drop_stale(
+        folder, {"horizon": horizon, "dt": dt, "goal_tolerance": goal_tolerance, **(config or {})}
+    )
+    todo = [
+        i for i in range(len(starts)) if not _reusable(folder / f"start_{i:04d}.json", starts[i])
+    ]
     jobs = [(builder, method, i, starts[i], horizon, dt, goal_tolerance) for i in todo]
     try:
         from tqdm.auto import tqdm
@@ -128,6 +139,35 @@ def run_method(
             bar.update()
     bar.close()
     return load_records(out_dir, method, len(starts))
+
+
+def _reusable(path: Path, x0: np.ndarray) -> bool:
+    """A saved record for this start index exists and was made from this same x0."""
+    if not path.exists():
+        return False
+    try:
+        saved = json.loads(path.read_text()).get("x0")
+    except (OSError, ValueError):
+        return False
+    return saved is not None and np.allclose(saved, x0, rtol=0.0, atol=1e-12)
+
+
+def _drop_stale(folder: Path, config: dict[str, Any]) -> None:
+    """Delete ``folder``'s records if they were made under another ``config``."""
+    path = folder / "config.json"
+    text = json.dumps(config, sort_keys=True)
+    old = path.read_text() if path.exists() else None
+    records = sorted(folder.glob("start_*.json")) if folder.exists() else []
+    if records and old != text:
+        warnings.warn(
+            f"{folder}: {len(records)} records were made under another configuration "
+            "(layout, horizon or trained run); rerunning them",
+            stacklevel=3,
+        )
+        for rec in records:
+            rec.unlink()
+    if old != text:
+        _atomic_write(path, text)
 
 
 def load_records(out_dir: Path, method: str, count: int) -> list[dict[str, Any]]:
@@ -192,7 +232,7 @@ def to_markdown(
     nmpc = paper.get("NMPC")
     head = (
         "| method | comp. time / traj (s) | cost (successful) | success | collisions "
-        "(steps / traj) | input viol. | min clearance | diverged | time ÷ NMPC | cost ÷ NMPC "
+        "(steps / traj) | input viol. | min clearance | non-finite | time ÷ NMPC | cost ÷ NMPC "
         "(both complete, n) | paper time ÷ NMPC | paper cost ÷ NMPC |"
     )
     lines = [head, "|" + "---|" * 12]

@@ -82,3 +82,36 @@ def test_missing_baseline_or_run_is_skipped_with_a_message(monkeypatch) -> None:
     assert keep == ["oracle"]
     assert any("cadrl" in s and "pip install" in s for s in skipped)
     assert any("learned-cf" in s and "safefilter train" in s for s in skipped)
+
+
+def test_stale_records_are_rerun_not_reused(tmp_path) -> None:
+    """A record is reused only for the same start and the same configuration (e.g. the
+    same trained run): otherwise the learned rows would silently report old networks."""
+    from safefilter.systems.registry import make_system
+
+    system = make_system("vehicle")
+    starts = system.sample_initial_states(2, np.random.default_rng(5))
+    calls: list[str] = []
+    builder = functools.partial(_builder, calls=calls)
+    kw = dict(horizon=0.5, workers=1, progress=False)
+    run_method(builder, "oracle", starts, tmp_path, config={"run": "a"}, **kw)
+    run_method(builder, "oracle", starts, tmp_path, config={"run": "a"}, **kw)
+    assert len(calls) == 2  # same config, same starts: reused
+    with pytest.warns(UserWarning, match="another configuration"):
+        run_method(builder, "oracle", starts, tmp_path, config={"run": "b"}, **kw)
+    assert len(calls) == 4
+    other = starts.copy()
+    other[1, 0] += 0.1
+    recs = run_method(builder, "oracle", other, tmp_path, config={"run": "b"}, **kw)
+    assert len(calls) == 5  # only the changed start
+    assert np.allclose(recs[1]["x0"], other[1])
+
+
+def test_run_fingerprint_follows_the_trained_networks(tmp_path) -> None:
+    (tmp_path / "models").mkdir()
+    assert bench_cmd.run_fingerprint(tmp_path / "nowhere") is None
+    (tmp_path / "run.json").write_text("{}")
+    (tmp_path / "models" / "barrier.pt").write_bytes(b"one")
+    first = bench_cmd.run_fingerprint(tmp_path)
+    (tmp_path / "models" / "barrier.pt").write_bytes(b"two")
+    assert first is not None and bench_cmd.run_fingerprint(tmp_path) != first

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import shlex
 import sys
 import time
@@ -116,6 +117,7 @@ def build(
             dt=dt,
             gamma=cfg["gamma"],
             input_set=system.input_set,
+            barrier_guard=True,
         )
         return system, (_supervise(system, filt, policy, dt) if sup else filt.step)
     if base in FILTER_VARIANTS:
@@ -146,7 +148,12 @@ def build(
         else:
             opts.update(mode="closed_form", input_update="paper")
         filt = ICBFFilter(
-            dyn, barrier, TrackingLaw(pol, dyn, run.gain), input_set=system.input_set, **opts
+            dyn,
+            barrier,
+            TrackingLaw(pol, dyn, run.gain),
+            input_set=system.input_set,
+            barrier_guard=True,
+            **opts,
         )
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
     if base == "nmpc":
@@ -178,6 +185,21 @@ def _available(
         else:
             keep.append(m)
     return keep, skipped
+
+
+def run_fingerprint(run_dir: str | Path) -> str | None:
+    """SHA-256 of a trained run's ``run.json`` and ``models/*.pt`` (None if absent): the
+    learned rows' records are reused only for the same trained networks."""
+    root = Path(run_dir)
+    files = [root / "run.json", *sorted((root / "models").glob("*.pt"))]
+    files = [f for f in files if f.exists()]
+    if not files:
+        return None
+    digest = hashlib.sha256()
+    for f in files:
+        digest.update(f.name.encode())
+        digest.update(f.read_bytes())
+    return digest.hexdigest()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -226,9 +248,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     records = {}
     t0 = time.perf_counter()
+    layout = {
+        "system": args.system,
+        "obstacles": np.asarray(system.obstacles.centers).tolist(),
+        "radii": np.asarray(system.obstacles.radii).tolist(),
+    }
+    trained = run_fingerprint(run_dir)
     for method in methods:
+        config = {**layout, "run": trained} if method.startswith("learned") else layout
         records[method] = run_method(
-            builder, method, starts, out, horizon=args.horizon, dt=dt, workers=args.workers
+            builder,
+            method,
+            starts,
+            out,
+            horizon=args.horizon,
+            dt=dt,
+            workers=args.workers,
+            config=config,
         )
         print(f"{method}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     if "learned-cf" in records:
