@@ -197,7 +197,11 @@ def summarize(
             "collision_steps": int(sum(r["collisions"] for r in recs)),
             "collision_trajectories": int(sum(r["collisions"] > 0 for r in recs)),
             "input_violation_steps": int(sum(r["input_violations"] for r in recs)),
-            "min_clearance": float(min(r["min_clearance"] for r in recs)),
+            "min_clearance": float(
+                np.nanmin([r["min_clearance"] for r in recs])
+                if any(np.isfinite(r["min_clearance"]) for r in recs)
+                else math.nan
+            ),
             "cost_mean_successful": float(cost[ok].mean()) if ok.any() else math.nan,
             "cost_mean_all": float(cost.mean()),
             "plant_time_mean_s": float(np.mean([r["plant_time"] for r in recs])),

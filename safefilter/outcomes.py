@@ -49,9 +49,10 @@ def classify_outcome(
     pos = np.asarray(positions, dtype=float)
     if pos.ndim != 2 or len(pos) == 0:
         raise ValueError(f"positions must have shape (K+1, d) with K >= 0, got {pos.shape}")
-    finite = bool(np.all(np.isfinite(pos)))
-    if finite and np.any(system.obstacles.clearance(pos) < 0):
-        return "collision"
+    rows_ok = np.all(np.isfinite(pos), axis=1)
+    finite = bool(rows_ok.all())
+    if np.any(system.obstacles.clearance(pos[rows_ok]) < 0):
+        return "collision"  # also when it went non-finite afterwards
     if reached and finite:
         return "success"
     box = system.state_box()

@@ -8,6 +8,7 @@ plant time are measured apart.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -45,7 +46,8 @@ class Metrics:
 
     ``cost`` J = Σ_k x_kᵀQx_k + u_kᵀRu_k up to the goal (or the horizon);
     ``collisions`` steps with a position inside an obstacle; ``input_violations``
-    steps with u outside U (tolerance 1e-9); ``min_clearance`` (m);
+    steps with u outside U (tolerance 1e-9); ``min_clearance`` (m) over the finite
+    states (NaN if there are none);
     ``controller_time`` and ``plant_time`` in seconds; ``fallbacks`` steps whose
     controller said so (``info.fallback``: a filter fallback, an NMPC safe stop);
     ``status_counts`` per status.
@@ -155,6 +157,7 @@ def trajectory_metrics(
     xs, us = traj.states[:end], traj.inputs[:end]
     cost = float(np.einsum("ki,ij,kj->", xs, Qm, xs) + np.einsum("ki,ij,kj->", us, Rm, us))
     clearance = system.obstacles.clearance(system.position(traj.states))
+    finite = np.isfinite(clearance)
     in_u = (
         system.input_set.margin(traj.inputs) >= -input_tolerance
         if len(traj.inputs)
@@ -167,7 +170,7 @@ def trajectory_metrics(
         cost=cost,
         collisions=int(np.sum(clearance < 0)),
         input_violations=int(np.sum(~in_u)),
-        min_clearance=float(clearance.min()),
+        min_clearance=float(np.min(clearance[finite])) if finite.any() else math.nan,
         controller_time=float(traj.controller_times.sum()),
         plant_time=float(traj.plant_time),
         fallbacks=int(traj.fallback_steps),

@@ -349,6 +349,17 @@ def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
     assert set(metrics["closed_loop"]) >= {"learned (closed_form)"}
     assert all((out / f).exists() for f in metrics["figures"])
     assert "success" in pipeline.format_table(metrics)
+    # the benchmark's like-for-like oracle: true model and barrier, this run's π_θ
+    from safefilter.commands import benchmark as bench_cmd
+
+    kw = dict(system_name="vehicle", obstacles=None, seed=0, run_dir=str(out), dt=0.1)
+    _, step = bench_cmd.build("oracle-pi", **kw)
+    filt = step.__self__
+    x0 = np.array([0.8, 0.7, 1.0])
+    with torch.no_grad():
+        pi_x = run.policy(torch.as_tensor(x0[None], dtype=torch.float32))[0].numpy()
+    np.testing.assert_allclose(filt.law.policy(x0), pi_x, atol=1e-5)
+    np.testing.assert_allclose(filt.dynamics(x0, np.zeros(2)), Vehicle().dynamics(x0, np.zeros(2)))
 
 
 def test_changing_one_data_set_leaves_the_others_on_disk(tmp_path):

@@ -46,6 +46,9 @@ def test_each_class_on_a_known_trajectory(vehicle) -> None:
     nan = clear.copy()
     nan[-1] = np.nan
     assert classify_outcome(vehicle, nan, False, DT) == "diverged"
+    crashed = through.copy()
+    crashed[-5:] = np.nan  # through the obstacle, then non-finite: still a collision
+    assert classify_outcome(vehicle, crashed, False, DT) == "collision"
 
 
 def test_collision_takes_precedence_and_counts_cover_every_class(vehicle) -> None:
@@ -85,3 +88,24 @@ def test_report_tables_and_failure_figure(vehicle, tmp_path) -> None:
     figure = write_failure_figure(vehicle, records, tmp_path)
     assert figure is not None and figure.stat().st_size > 0
     assert write_failure_figure(vehicle, {"b": [rec("success", path)]}, tmp_path) is None
+
+
+def test_min_clearance_ignores_non_finite_states(vehicle) -> None:
+    from safefilter.simulation import Trajectory, trajectory_metrics
+
+    c, r = vehicle.obstacles.centers[0], float(vehicle.obstacles.radii[0])
+    pos = _line(c + [0.0, r + 0.3], c + [0.0, r + 0.1], 10)
+    states = np.hstack([pos, np.zeros((11, 1))])
+    states[-2:] = np.nan
+    traj = Trajectory(
+        states=states,
+        inputs=np.zeros((10, 2)),
+        times=DT * np.arange(11),
+        controller_times=np.zeros(10),
+        plant_time=0.0,
+    )
+    met = trajectory_metrics(vehicle, traj)
+    expected = float(np.linalg.norm(pos[8] - c) - r)  # the last finite state is the closest
+    assert met.min_clearance == pytest.approx(expected)
+    rows = summarize({"a": [dict(met.as_dict(), steps=10, finite=False)]})
+    assert rows[0]["min_clearance"] == pytest.approx(expected)

@@ -6,8 +6,10 @@ the starts come from a random stream disjoint from every training draw
 so an interrupted run resumes. Methods (``--methods``, default all available):
 
 - ``oracle`` / ``oracle+sup``: ICBF filter, true model, analytic barrier,
-  the system's go-to-goal nominal (QP, OSQP direct); ``+sup`` adds the
+  the system's go-to-goal nominal (QP, the default back-end); ``+sup`` adds the
   deadlock supervisor (``safefilter.supervisor``);
+- ``oracle-pi`` (and ``+sup``): the same with the trained run's π_θ as the
+  nominal: the learned rows' like-for-like reference;
 - ``learned-cf``, ``learned-qp``, ``learned-qp-osqp``, ``learned-paper`` (and
   ``+sup`` each): the learned filter (the paper's neural h_θ) from ``--run``
   (closed form; QP with the default back-end, daqp_direct; QP with OSQP
@@ -52,6 +54,8 @@ FILTER_VARIANTS = (
 ALL_METHODS = (
     "oracle",
     "oracle+sup",
+    "oracle-pi",
+    "oracle-pi+sup",
     *FILTER_VARIANTS,
     *(f"{m}+sup" for m in FILTER_VARIANTS),
     "nmpc",
@@ -95,6 +99,32 @@ def build(
     """``(system, controller)`` for ``method`` (module-level, so it pickles for workers)."""
     system = make_system(system_name, obstacles=obstacles, seed=seed)
     base, sup = method.removesuffix("+sup"), method.endswith("+sup")
+    if base == "oracle-pi":  # the oracle's model and barrier, the learned run's π_θ
+        if run_dir is None:
+            raise SystemExit(f"method {method!r} needs --run RUN_DIR (a trained run folder)")
+        from learning.learned_filter import numpy_adapters
+
+        run = _load(run_dir)
+        system = run.system
+        cfg = ORACLE_SETTINGS.get(system_name, dict(gamma=5.0))
+        barrier = (
+            system.analytic_barrier(alpha=cfg["alpha"])
+            if "alpha" in cfg
+            else system.analytic_barrier()
+        )
+        pi = numpy_adapters(run.dynamics, run.policy, run.barrier)[1]
+        if sup:
+            pi = GoalSwitchingPolicy(pi, goal=system.goal, position_index=position_index(system))
+        filt = ICBFFilter(
+            system.dynamics,
+            barrier,
+            TrackingLaw(pi, system.dynamics, run.gain),
+            dt=dt,
+            gamma=cfg["gamma"],
+            input_set=system.input_set,
+            barrier_guard=True,
+        )
+        return system, (_supervise(system, filt, pi, dt) if sup else filt.step)
     if base == "oracle":
         cfg = ORACLE_SETTINGS.get(system_name, dict(gamma=5.0))
         barrier = (
@@ -176,7 +206,9 @@ def _available(
     keep, skipped = [], []
     for m in methods:
         base = m.removesuffix("+sup")
-        if base in FILTER_VARIANTS and (run_dir is None or not Path(run_dir, "models").exists()):
+        if (base in FILTER_VARIANTS or base == "oracle-pi") and (
+            run_dir is None or not Path(run_dir, "models").exists()
+        ):
             skipped.append(f"{m}: no trained run at {run_dir} (run `safefilter train` first)")
         elif base.startswith("learned-struct") and system_name != "vehicle":
             skipped.append(f"{m}: the structured barrier needs relative degree 1 (vehicle only)")
@@ -255,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     trained = run_fingerprint(run_dir)
     for method in methods:
-        config = {**layout, "run": trained} if method.startswith("learned") else layout
+        uses_run = method.startswith(("learned", "oracle-pi"))
+        config = {**layout, "run": trained} if uses_run else layout
         records[method] = run_method(
             builder,
             method,
