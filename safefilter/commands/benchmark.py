@@ -87,6 +87,27 @@ def _supervise(system: Any, filt: ICBFFilter, policy: GoalSwitchingPolicy, dt: f
     return DeadlockSupervisor(system, filt, policy, dt=dt)
 
 
+def _oracle_controller(
+    system: Any, system_name: str, policy: Any, dt: float, sup: bool, gain: float = 10.0
+) -> Any:
+    """The ICBF filter with the true model and the analytic barrier around ``policy``
+    (with the deadlock supervisor when ``sup``): the oracle rows."""
+    cfg = ORACLE_SETTINGS.get(system_name, dict(gamma=5.0))
+    barrier = (
+        system.analytic_barrier(alpha=cfg["alpha"]) if "alpha" in cfg else system.analytic_barrier()
+    )
+    filt = ICBFFilter(
+        system.dynamics,
+        barrier,
+        TrackingLaw(policy, system.dynamics, gain),
+        dt=dt,
+        gamma=cfg["gamma"],
+        input_set=system.input_set,
+        barrier_guard=True,
+    )
+    return _supervise(system, filt, policy, dt) if sup else filt.step
+
+
 def build(
     method: str,
     *,
@@ -105,33 +126,13 @@ def build(
         from learning.learned_filter import numpy_adapters
 
         run = _load(run_dir)
-        system = run.system
-        cfg = ORACLE_SETTINGS.get(system_name, dict(gamma=5.0))
-        barrier = (
-            system.analytic_barrier(alpha=cfg["alpha"])
-            if "alpha" in cfg
-            else system.analytic_barrier()
-        )
-        pi = numpy_adapters(run.dynamics, run.policy, run.barrier)[1]
+        pi: Any = numpy_adapters(run.dynamics, run.policy, run.barrier)[1]
         if sup:
-            pi = GoalSwitchingPolicy(pi, goal=system.goal, position_index=position_index(system))
-        filt = ICBFFilter(
-            system.dynamics,
-            barrier,
-            TrackingLaw(pi, system.dynamics, run.gain),
-            dt=dt,
-            gamma=cfg["gamma"],
-            input_set=system.input_set,
-            barrier_guard=True,
-        )
-        return system, (_supervise(system, filt, pi, dt) if sup else filt.step)
+            pi = GoalSwitchingPolicy(
+                pi, goal=run.system.goal, position_index=position_index(run.system)
+            )
+        return run.system, _oracle_controller(run.system, system_name, pi, dt, sup, run.gain)
     if base == "oracle":
-        cfg = ORACLE_SETTINGS.get(system_name, dict(gamma=5.0))
-        barrier = (
-            system.analytic_barrier(alpha=cfg["alpha"])
-            if "alpha" in cfg
-            else system.analytic_barrier()
-        )
         nominal = system.nominal()
         policy: Any = nominal
         if sup and hasattr(nominal, "goal"):
@@ -140,16 +141,7 @@ def build(
             policy = GoalSwitchingPolicy(
                 nominal, goal=system.goal, position_index=position_index(system)
             )
-        filt = ICBFFilter(
-            system.dynamics,
-            barrier,
-            TrackingLaw(policy, system.dynamics),
-            dt=dt,
-            gamma=cfg["gamma"],
-            input_set=system.input_set,
-            barrier_guard=True,
-        )
-        return system, (_supervise(system, filt, policy, dt) if sup else filt.step)
+        return system, _oracle_controller(system, system_name, policy, dt, sup)
     if base in FILTER_VARIANTS:
         if run_dir is None:
             raise SystemExit(f"method {method!r} needs --run RUN_DIR (a trained run folder)")
