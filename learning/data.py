@@ -54,6 +54,7 @@ __all__ = [
     "rng_for",
     "rng_seed",
     "random_input_trajectories",
+    "exploration_spec",
     "expert_trajectories",
     "labelled_samples",
     "label_safe",
@@ -185,6 +186,26 @@ def label_safe(system: Any, x: np.ndarray, u: np.ndarray, settings: DataSettings
 
 
 # ----------------------------------------------------------------------------- shards
+def _uses_feedback(system: Any, settings: DataSettings) -> bool:
+    use = settings.random_feedback
+    return bool(getattr(system, "random_feedback", False)) if use is None else bool(use)
+
+
+def _noise_bound(system: Any, settings: DataSettings) -> float:
+    """b of D_F's noise: a system may scale the range to its own input normalization
+    (the quadrotors: ±1 tumbles the airframe within a second)."""
+    return settings.random_input_bound * float(getattr(system, "random_input_scale", 1.0))
+
+
+def exploration_spec(system: Any, settings: DataSettings) -> dict[str, Any]:
+    """What D_F's inputs are, resolved for this system: recorded with the data set, so
+    a change of the system's defaults (feedback, noise scale) regenerates it."""
+    return {
+        "feedback": _uses_feedback(system, settings),
+        "noise_bound": _noise_bound(system, settings),
+    }
+
+
 def _exploration_feedback(
     system: Any, settings: DataSettings, count: int, steps: int, rng: np.random.Generator
 ) -> Callable[[np.ndarray, int], np.ndarray] | None:
@@ -196,10 +217,7 @@ def _exploration_feedback(
     state box's positions and redrawn every ``settings.waypoint_period`` seconds.
     π aims at the goal, so the waypoint enters as a position shift.
     """
-    use = settings.random_feedback
-    if use is None:
-        use = bool(getattr(system, "random_feedback", False))
-    if not use:
+    if not _uses_feedback(system, settings):
         return None
     law = nominal_policy(system)
     index = np.asarray(position_index(system))
@@ -240,9 +258,7 @@ def random_input_trajectories(
     """
     steps = int(round(settings.random_horizon / settings.dt))
     n, m = system.state_dim, system.input_dim
-    # A system may scale the random-input range to its own input normalization
-    # (the quadrotors: ±1 tumbles the airframe within a second).
-    b = settings.random_input_bound * float(getattr(system, "random_input_scale", 1.0))
+    b = _noise_bound(system, settings)
     feedback = _exploration_feedback(system, settings, count, steps, rng)
     # with feedback, start where the closed loop starts (at rest): the go-to-goal law
     # does not recover every state of the box (e.g. yawed and spinning)
@@ -530,6 +546,7 @@ def generate_data(
             "size": int(total),
             "shard_size": int(per),
             "settings": settings.__dict__,
+            "exploration": exploration_spec(system, settings) if dataset == "D_F" else None,
             "version": package_version(),
         }
         final = data_dir / f"{dataset}.npz"
@@ -613,7 +630,7 @@ def _relevant_settings(dataset: str, settings: dict[str, Any] | None) -> dict[st
 
 
 def _same(old: dict[str, Any], new: dict[str, Any]) -> bool:
-    keys = ("dataset", "system", "seed", "size", "shard_size")
+    keys = ("dataset", "system", "seed", "size", "shard_size", "exploration")
     dataset = str(new["dataset"])
 
     def dump(value: Any) -> str:

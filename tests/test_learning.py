@@ -379,6 +379,19 @@ def test_changing_one_data_set_leaves_the_others_on_disk(tmp_path):
     changed = {n for n, p in paths.items() if p.stat().st_mtime_ns != stamp[n]}
     assert changed == {"D_F"}
     assert load_dataset(paths["D_F"])["inputs"].shape[1] == 30
+    # what D_F's inputs are is resolved per system and recorded: turning the
+    # exploration feedback on (here through the settings) regenerates D_F alone
+    stamp = {name: path.stat().st_mtime_ns for name, path in paths.items()}
+    steered = longer.replace(data={"random_feedback": True})
+    generate_data(tmp_path, vehicle, steered, seed=3, workers=1, progress=False)
+    changed = {n for n, p in paths.items() if p.stat().st_mtime_ns != stamp[n]}
+    assert changed == {"D_F"}
+    meta = json.loads(paths["D_F"].with_suffix(".json").read_text())
+    assert meta["exploration"] == {"feedback": True, "noise_bound": 1.0}
+    from learning.data import exploration_spec, make_system
+
+    quad = make_system("quadrotor")
+    assert exploration_spec(quad, TINY.data) == {"feedback": True, "noise_bound": 0.25}
 
 
 def test_model_rollouts_open_loop_replay_and_closed_loop_with_a_perfect_model():
