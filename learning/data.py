@@ -305,7 +305,7 @@ def _expert_controller(system: Any, settings: DataSettings) -> Callable[[np.ndar
         system,
         dt=settings.dt,
         horizon=settings.nmpc_horizon,
-        constraints="expert",
+        constraints="input" if settings.expert_input_set else "expert",
         solver=settings.nmpc_solver,
         terminal_weight=10.0,
     )
@@ -611,6 +611,7 @@ SETTINGS_OF = {
         "expert_stop_at_goal",
         "expert_extra_steps",
         "expert",
+        "expert_input_set",
         "nmpc_horizon",
         "nmpc_solver",
     ),

@@ -4,7 +4,8 @@ The paper's expert NMPC ignores the input set U (DESIGN §3), and π_θ's output
 saturated into U (``TrainSettings.policy_saturation``). This module drives the
 true system from the run's evaluation starts, *without obstacles*, with
 
-- the expert itself (inputs as it plans them, unbounded),
+- the expert itself (inputs as it plans them: unbounded, unless the run's
+  ``expert_input_set``),
 - the expert with its inputs saturated exactly as π_θ's are
   (``r·tanh(‖u‖/r)·u/‖u‖``, r = policy_saturation·r_U),
 - π_θ itself,
@@ -98,7 +99,7 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
         run.system,
         dt=data.dt,
         horizon=data.nmpc_horizon,
-        constraints="expert",
+        constraints="input" if data.expert_input_set else "expert",
         solver=data.nmpc_solver,
         terminal_weight=10.0,
     )

@@ -58,6 +58,10 @@ class DataSettings:
     expert: str = "nmpc"
     """D_c: ``"nmpc"`` (safefilter.nmpc, constraints="expert") or ``"nominal"`` (the
     system's hand-written go-to-goal law; vehicle only — fast, for tests)."""
+    expert_input_set: bool = False
+    """D_c: the expert keeps ‖u‖ ≤ r_U (NMPC ``constraints="input"``; obstacles still
+    ignored). False is the paper's expert, which ignores U: saturated into U it reaches
+    the goal from 44/100 vehicle starts in free space (``learning.expert_ceiling``)."""
     nmpc_horizon: int = 20
     """D_c: NMPC prediction horizon (steps)."""
     nmpc_solver: str = "ipopt"

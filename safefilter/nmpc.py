@@ -6,15 +6,17 @@ At each step, from the measured state x̂, the controller solves (DESIGN §3, §
     over        x_0..x_N, u_0..u_{N-1}
     subject to  x_0 = x̂,   x_{k+1} = Φ_RK4(x_k, u_k, Δt)                      (both)
                 ‖p(x_k) − c_i‖² ≥ (r_i + margin)²   k = 1..N, i = 1..M       (baseline)
-                ‖u_k‖² ≤ (r_U − input_margin)²       k = 0..N−1               (baseline)
+                ‖u_k‖² ≤ (r_U − input_margin)²       k = 0..N−1      (baseline, input)
 
 with x_g the goal state (the goal position, every other state zero: hover for the
 quadrotors), Q = I (but no weight on the vehicle's free heading, see
 ``default_state_weights``), R = 0.1·I and w_N = 10 by default, and applies
 u_0. The *expert* (``constraints="expert"``) is the paper's NMPC that ignores obstacles and
 the input set (they are the ICBF's job); the *baseline* (``constraints="baseline"``) is the
-comparison method of Tables 1–2. The NLP is built once (multiple shooting, variables
-ordered stage by stage as Fatrop's structure detection wants), with x̂ a parameter, and
+comparison method of Tables 1–2; ``constraints="input"`` keeps the input set and ignores
+the obstacles (an expert whose inputs π_θ can imitate without saturating them). The NLP
+is built once (multiple shooting, variables ordered stage by stage as Fatrop's structure
+detection wants), with x̂ a parameter, and
 every solve is warm-started from the previous plan shifted by one step.
 
 Every returned plan is checked: the solver must report success and the plan must satisfy
@@ -48,7 +50,7 @@ __all__ = [
     "STATUSES",
 ]
 
-CONSTRAINTS = ("expert", "baseline")
+CONSTRAINTS = ("expert", "input", "baseline")
 STATUSES = ("solved", "failed-safe-stop", "infeasible-safe-stop")
 """``info.status`` values: a usable plan, a failed solve, a plan that failed the check."""
 
@@ -163,7 +165,7 @@ class NMPC:
         Shooting interval and control period Δt (s).
     horizon : int
         N intervals.
-    constraints : {"expert", "baseline"}
+    constraints : {"expert", "input", "baseline"}
     solver : {"ipopt", "fatrop"} or another CasADi nlpsol plugin
     terminal_weight : float
         w_N ≥ 0.
@@ -304,6 +306,7 @@ class NMPC:
         ubg: list[Any] = []
         obs = sysm.obstacles
         constrained = self.constraints == "baseline"
+        input_bounded = self.constraints in ("input", "baseline")
         r_u2 = (float(sysm.input_set.radius) - self.input_margin) ** 2
         # stage by stage: the initial condition, the gap x_{k+1} − Φ(x_k, u_k), then the
         # path constraints on (x_k, u_k); Fatrop's structure detection needs this order
@@ -327,7 +330,7 @@ class NMPC:
                     g.append(ca.dot(diff, diff))
                     lbg.append([(obs.radii[i] + self.obstacle_margin) ** 2])
                     ubg.append([np.inf])
-            if constrained and k < N:
+            if input_bounded and k < N:
                 g.append(ca.dot(U[k], U[k]))
                 lbg.append([-np.inf])
                 ubg.append([r_u2])

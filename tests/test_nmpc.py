@@ -36,6 +36,27 @@ def test_expert_brings_the_vehicle_to_the_goal(vehicle, vehicle_starts):
         assert set(traj.statuses) == {"solved"}
 
 
+def test_input_expert_keeps_u_in_the_ball_and_ignores_the_obstacles(vehicle, vehicle_starts):
+    """constraints="input": the expert with the input set but no obstacle rows; the plain
+    expert leaves the ball on the same starts (it drives at up to ~3 m/s)."""
+    bounded = NMPC(vehicle, constraints="input")
+    free = NMPC(vehicle, constraints="expert")
+    for x0 in vehicle_starts[:2]:
+        bounded.reset()
+        free.reset()
+        inside = simulate(vehicle, bounded, x0, horizon=10.0, dt=0.1)
+        outside = simulate(vehicle, free, x0, horizon=2.0, dt=0.1)
+        assert np.linalg.norm(inside.inputs, axis=1).max() <= 0.5 + 1e-6
+        assert np.linalg.norm(outside.inputs, axis=1).max() > 0.6
+        assert set(inside.statuses) == {"solved"}
+    # no obstacle constraints: the plan toward the goal may cross an obstacle disc
+    c = vehicle.obstacles.centers[0]
+    x0 = np.array([c[0], c[1] + 0.2, -np.pi / 2])  # right above it, facing it
+    bounded.reset()
+    traj = simulate(vehicle, bounded, x0, horizon=3.0, dt=0.1)
+    assert trajectory_metrics(vehicle, traj).collisions > 0
+
+
 def test_baseline_never_collides_and_keeps_the_input_in_the_ball(vehicle, vehicle_starts):
     ctrl = NMPC(vehicle, constraints="baseline")
     reached = 0
