@@ -16,8 +16,8 @@ the input set (they are the ICBF's job); the *baseline* (``constraints="baseline
 comparison method of Tables 1–2; ``constraints="input"`` keeps the input set and ignores
 the obstacles (an expert whose inputs π_θ can imitate without saturating them). The NLP
 is built once (multiple shooting, variables ordered stage by stage as Fatrop's structure
-detection wants), with x̂ a parameter, and
-every solve is warm-started from the previous plan shifted by one step.
+detection wants), with x̂ a parameter, and every solve is warm-started from the previous
+plan shifted by one step.
 
 Every returned plan is checked: the solver must report success and the plan must satisfy
 every constraint to ``feasibility_tol``, with finite values. Otherwise the controller
