@@ -1,7 +1,7 @@
 """``safefilter datagen | train | simulate SYSTEM``: the learning pipeline's CLI steps.
 
 ``main(argv)`` takes ``argv[0]`` in ``datagen | train | simulate``, then
-``SYSTEM [--preset small|paper] [--out DIR] [--seed S]``. Each step reads the
+``SYSTEM [--preset small|paper|paper-input] [--out DIR] [--seed S]``. Each step reads the
 previous one's outputs from the run folder (default ``runs/SYSTEM-PRESET``).
 """
 
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in STEPS:
         print(
-            f"usage: safefilter {{{'|'.join(STEPS)}}} SYSTEM [--preset small|paper] "
+            f"usage: safefilter {{{'|'.join(STEPS)}}} SYSTEM [--preset small|paper|paper-input] "
             "[--out DIR] [--seed S]",
             file=sys.stderr,
         )

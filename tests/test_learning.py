@@ -112,6 +112,13 @@ def test_presets_reject_unknown_names():
     ) == (1000, 1000, 100_000, 10_000)  # D_h: 10× DESIGN §3's, see presets.py
     assert paper.data.random_horizon == 10.0 and paper.data.dt == 0.1
     assert type(paper).from_dict(json.loads(json.dumps(paper.as_dict()))) == paper
+    # paper-input is the paper preset with the input-set expert, nothing else
+    import dataclasses
+
+    inp = get_preset("paper-input")
+    assert inp.data.expert_input_set and not paper.data.expert_input_set
+    assert dataclasses.replace(inp.data, expert_input_set=False) == paper.data
+    assert inp.train == paper.train and inp.evaluation == paper.evaluation
 
 
 def test_p_q_autograd_match_finite_differences():

@@ -237,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--preset",
         default="paper",
-        choices=["small", "paper"],
+        choices=["small", "paper", "paper-input"],
         help="which trained run to use for the learned rows (runs/SYSTEM-PRESET)",
     )
     ap.add_argument("--run", default=None, help="trained run folder (default runs/SYSTEM-PRESET)")
