@@ -165,6 +165,35 @@ def _check_obstacles(obstacles: Any) -> None:
         raise ProblemError(f"obstacles must be an Obstacles with d=3 (spheres), got {obstacles!r}")
 
 
+def _check_airframe(system: Any, positive: tuple[str, ...]) -> None:
+    """The checks both airframes share (the ``positive`` fields, inertia, torque scale,
+    obstacles); stores the goal as a (3,) float array."""
+    _check_obstacles(system.obstacles)
+    for name in positive:
+        value = getattr(system, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ProblemError(f"{name} must be a finite positive float, got {value}")
+    inertia, scale = system.inertia, system.torque_scale
+    if len(inertia) != 3 or not all(math.isfinite(j) and j > 0 for j in inertia):
+        raise ProblemError(f"inertia must be 3 positive floats (kg·m²), got {inertia}")
+    if len(scale) != 3 or not all(s > 0 for s in scale):
+        raise ProblemError(f"torque_scale must be 3 positive floats (N·m), got {scale}")
+    goal = np.asarray(system.goal, dtype=float).reshape(-1)
+    if goal.shape != (3,):
+        raise ProblemError(f"goal must have shape (3,), got {goal.shape}")
+    object.__setattr__(system, "goal", goal)
+
+
+RANDOM_INPUT_SCALE = 0.25
+"""[choice] Both airframes' random-input data use ``scale·[−1, 1]^m``: full-range
+normalized deviations tumble the airframe past the Euler singularity within a second."""
+RANDOM_FEEDBACK = True
+"""[choice] Both airframes' random-input data add the noise to the go-to-goal PD law
+aimed at random waypoints (``learning.data``). With open-loop noise (scale 0.1) the
+airframe drifts out of the box and F_θ never sees the states the closed loop visits
+(measured on the ``small`` run: median 10 s rollout position error 348 m)."""
+
+
 @dataclass(frozen=True, eq=False)
 class Quadrotor:
     """Beard's quadrotor (12 states, 4 normalized inputs) among spherical obstacles.
@@ -190,31 +219,13 @@ class Quadrotor:
     input_radius: float = 0.5
     goal: np.ndarray = field(default_factory=lambda: np.zeros(3))
     name: str = "quadrotor"
-    random_input_scale: float = 0.25
-    """[choice] Random-input data use ``scale·[−1, 1]^m``: full-range normalized
-    deviations tumble the airframe past the Euler singularity within a second."""
-    random_feedback: bool = True
-    """[choice] Random-input data add the noise to the go-to-goal PD law aimed at random
-    waypoints (``learning.data``). With open-loop noise (scale 0.1) the airframe drifts
-    out of the box and F_θ never sees the states the closed loop visits (measured on the
-    ``small`` run: median 10 s rollout position error 348 m)."""
+    random_input_scale: float = RANDOM_INPUT_SCALE  # D_F noise scale (see the constant)
+    random_feedback: bool = RANDOM_FEEDBACK  # D_F exploration with feedback (ditto)
     state_dim: int = 12
     input_dim: int = 4
 
     def __post_init__(self) -> None:
-        _check_obstacles(self.obstacles)
-        if not (math.isfinite(self.mass) and self.mass > 0):
-            raise ProblemError(f"mass must be a finite positive float (kg), got {self.mass}")
-        if len(self.inertia) != 3 or not all(math.isfinite(j) and j > 0 for j in self.inertia):
-            raise ProblemError(f"inertia must be 3 positive floats (kg·m²), got {self.inertia}")
-        if len(self.torque_scale) != 3 or not all(s > 0 for s in self.torque_scale):
-            raise ProblemError(
-                f"torque_scale must be 3 positive floats (N·m), got {self.torque_scale}"
-            )
-        goal = np.asarray(self.goal, dtype=float).reshape(-1)
-        if goal.shape != (3,):
-            raise ProblemError(f"goal must have shape (3,), got {goal.shape}")
-        object.__setattr__(self, "goal", goal)
+        _check_airframe(self, ("mass",))
 
     @property
     def hover_thrust(self) -> float:

@@ -48,14 +48,14 @@ from typing import Any
 
 import numpy as np
 
-from solvers.exceptions import ProblemError
-
 from ..sets import Ball, Box
 from .obstacles import Obstacles, random_layout
 from .quadrotor import (
+    RANDOM_FEEDBACK,
+    RANDOM_INPUT_SCALE,
     HighOrderObstacleBarrier,
     QuadrotorGoToGoal,
-    _check_obstacles,
+    _check_airframe,
     _check_xu,
     _matvec,
     _sample_rest_starts,
@@ -96,33 +96,13 @@ class QuadrotorPendulum:
     input_radius: float = 0.5
     goal: np.ndarray = field(default_factory=lambda: np.zeros(3))
     name: str = "quadrotor_pendulum"
-    random_input_scale: float = 0.25
-    """[choice] Random-input data use ``scale·[−1, 1]^m``: full-range normalized
-    deviations tumble the airframe past the Euler singularity within a second."""
-    random_feedback: bool = True
-    """[choice] Random-input data add the noise to the go-to-goal PD law aimed at random
-    waypoints (``learning.data``). With open-loop noise (scale 0.1) the airframe drifts
-    out of the box and F_θ never sees the states the closed loop visits (measured on the
-    ``small`` run: median 10 s rollout position error 348 m)."""
+    random_input_scale: float = RANDOM_INPUT_SCALE  # D_F noise scale (see the constant)
+    random_feedback: bool = RANDOM_FEEDBACK  # D_F exploration with feedback (ditto)
     state_dim: int = 16
     input_dim: int = 4
 
     def __post_init__(self) -> None:
-        _check_obstacles(self.obstacles)
-        for name in ("mass", "load_mass", "cable_length"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ProblemError(f"{name} must be a finite positive float, got {value}")
-        if len(self.inertia) != 3 or not all(math.isfinite(j) and j > 0 for j in self.inertia):
-            raise ProblemError(f"inertia must be 3 positive floats (kg·m²), got {self.inertia}")
-        if len(self.torque_scale) != 3 or not all(s > 0 for s in self.torque_scale):
-            raise ProblemError(
-                f"torque_scale must be 3 positive floats (N·m), got {self.torque_scale}"
-            )
-        goal = np.asarray(self.goal, dtype=float).reshape(-1)
-        if goal.shape != (3,):
-            raise ProblemError(f"goal must have shape (3,), got {goal.shape}")
-        object.__setattr__(self, "goal", goal)
+        _check_airframe(self, ("mass", "load_mass", "cable_length"))
 
     @property
     def total_mass(self) -> float:
