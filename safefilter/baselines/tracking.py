@@ -41,13 +41,15 @@ from __future__ import annotations
 
 import importlib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
 import numpy as np
 
 from solvers.exceptions import ProblemError, SolverNotFoundError
+
+from ..systems.quadrotor import attitude_inputs
 
 __all__ = [
     "BaselineInfo",
@@ -201,11 +203,6 @@ class VehicleVelocityTracker:
         return np.array([min(max(v_raw, -v_lim), v_lim), delta])
 
 
-def _smooth_radial(v: np.ndarray, radius: float) -> np.ndarray:
-    """v·radius/√(radius² + ‖v‖²): ≈ v near 0, norm strictly below ``radius``."""
-    return v * (radius / math.sqrt(radius * radius + float(v @ v)))
-
-
 @dataclass(frozen=True, eq=False)
 class QuadrotorVelocityTracker:
     """Velocity command → normalized (u_F, u_x, u_y, u_z) for the quadrotors.
@@ -233,7 +230,6 @@ class QuadrotorVelocityTracker:
     thrust_max: float = 0.3
     u_max: float = 0.45
     max_speed: float = 0.4
-    _scale: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         r_u = float(self.system.input_radius)
@@ -244,33 +240,24 @@ class QuadrotorVelocityTracker:
             )
         if not (self.max_speed > 0 and self.k_v > 0 and self.a_max > 0):
             raise ProblemError("k_v, a_max and max_speed must be positive")
-        object.__setattr__(self, "_scale", np.asarray(self.system.torque_scale, dtype=float))
 
     def __call__(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
         """u (4,) for state x (n,) and inertial velocity command w (3,) (m/s); ‖u‖ < u_max."""
         sysm = self.system
         x = np.asarray(x, dtype=float)
-        g = float(sysm.gravity)
         pdot = np.asarray(sysm.velocity(x), dtype=float)
         a = self.a_max * np.tanh(self.k_v * (np.asarray(w, dtype=float) - pdot) / self.a_max)
-        phi, theta, psi = float(x[6]), float(x[7]), float(x[8])
-        tilt = max(math.cos(phi) * math.cos(theta), 0.5)
-        u_f = (g + float(a[2])) / (g * tilt) - 1.0
-        cp, sp = math.cos(psi), math.sin(psi)
-        ax, ay = cp * a[0] + sp * a[1], -sp * a[0] + cp * a[1]
-        phi_d, theta_d = -ay / g, ax / g
-        jx, jy, jz = sysm.inertia
-        om = x[9:12]
-        tau = np.array(
-            [
-                jx * (self.k_a * (phi_d - phi) - self.k_w * om[0]),
-                jy * (self.k_a * (theta_d - theta) - self.k_w * om[1]),
-                jz * (-self.k_y * wrap_angle(psi) - self.k_r * om[2]),
-            ]
+        return attitude_inputs(
+            sysm,
+            x,
+            a,
+            k_a=self.k_a,
+            k_w=self.k_w,
+            k_y=self.k_y,
+            k_r=self.k_r,
+            thrust_max=self.thrust_max,
+            u_max=self.u_max,
         )
-        u_f = self.thrust_max * math.tanh(u_f / self.thrust_max)
-        rest = math.sqrt(self.u_max**2 - u_f * u_f)
-        return np.concatenate([[u_f], _smooth_radial(tau / self._scale, rest)])
 
 
 def make_tracker(system: Any) -> VehicleVelocityTracker | QuadrotorVelocityTracker:

@@ -418,6 +418,47 @@ def _smooth_radial_saturation(v: np.ndarray, radius: float) -> np.ndarray:
     return v * (radius / math.sqrt(radius * radius + float(v @ v)))
 
 
+def attitude_inputs(
+    system: Any,
+    x: np.ndarray,
+    a: np.ndarray,
+    *,
+    k_a: float,
+    k_w: float,
+    k_y: float,
+    k_r: float,
+    thrust_max: float,
+    u_max: float,
+) -> np.ndarray:
+    """Normalized inputs (4,) that realise an inertial acceleration demand a (3,) (m/s²).
+
+    The inner loop of ``QuadrotorGoToGoal`` (and of the baselines' velocity tracker):
+    thrust ``u_F = (g + a_z)/(g cos φ cos θ) − 1``; desired tilt from the horizontal
+    demand in the yaw frame; PD torques on the Euler angles and rates (yaw to 0); u_F
+    squashed to ±thrust_max, the torques radially into the ball left over (‖u‖ < u_max).
+    """
+    g = float(system.gravity)
+    phi, theta, psi = float(x[6]), float(x[7]), float(x[8])
+    tilt = max(math.cos(phi) * math.cos(theta), 0.5)
+    u_f = (g + float(a[2])) / (g * tilt) - 1.0
+    cp, sp = math.cos(psi), math.sin(psi)
+    ax, ay = cp * a[0] + sp * a[1], -sp * a[0] + cp * a[1]
+    phi_d, theta_d = -ay / g, ax / g
+    jx, jy, jz = system.inertia
+    om = x[9:12]
+    tau = np.array(
+        [
+            jx * (k_a * (phi_d - phi) - k_w * om[0]),
+            jy * (k_a * (theta_d - theta) - k_w * om[1]),
+            jz * (-k_y * math.atan2(math.sin(psi), math.cos(psi)) - k_r * om[2]),
+        ]
+    )
+    u_f = thrust_max * math.tanh(u_f / thrust_max)
+    rest = math.sqrt(u_max**2 - u_f * u_f)
+    u_tau = _smooth_radial_saturation(tau / np.asarray(system.torque_scale, dtype=float), rest)
+    return np.concatenate([[u_f], u_tau])
+
+
 @dataclass(frozen=True, eq=False)
 class QuadrotorGoToGoal:
     """Cascaded PD go-to-goal controller π(x) for the quadrotor (obstacles ignored).
@@ -469,29 +510,20 @@ class QuadrotorGoToGoal:
         x = np.asarray(x, dtype=float)
         if x.shape != (sysm.state_dim,):
             raise ProblemError(f"x must have shape ({sysm.state_dim},), got {x.shape}")
-        g = sysm.gravity
         e = x[:3] - sysm.goal
         pd = sysm.velocity(x)
         a = self.a_max * np.tanh((-self.k_p * e - self.k_d * pd) / self.a_max)
-        phi, theta, psi = x[6], x[7], x[8]
-        tilt = max(math.cos(phi) * math.cos(theta), 0.5)
-        u_f = (g + a[2]) / (g * tilt) - 1.0
-        cp, sp = math.cos(psi), math.sin(psi)
-        ax, ay = cp * a[0] + sp * a[1], -sp * a[0] + cp * a[1]
-        phi_d, theta_d = -ay / g, ax / g
-        jx, jy, jz = sysm.inertia
-        om = x[9:12]
-        tau = np.array(
-            [
-                jx * (self.k_a * (phi_d - phi) - self.k_w * om[0]),
-                jy * (self.k_a * (theta_d - theta) - self.k_w * om[1]),
-                jz * (-self.k_y * math.atan2(math.sin(psi), math.cos(psi)) - self.k_r * om[2]),
-            ]
+        return attitude_inputs(
+            sysm,
+            x,
+            a,
+            k_a=self.k_a,
+            k_w=self.k_w,
+            k_y=self.k_y,
+            k_r=self.k_r,
+            thrust_max=self.thrust_max,
+            u_max=self.u_max,
         )
-        u_f = self.thrust_max * math.tanh(u_f / self.thrust_max)
-        rest = math.sqrt(self.u_max**2 - u_f * u_f)
-        u_tau = _smooth_radial_saturation(tau / np.asarray(sysm.torque_scale), rest)
-        return np.concatenate([[u_f], u_tau])
 
     def jacobian(self, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
         """∂π/∂x (4, n) by central differences (step ``eps``)."""
