@@ -122,17 +122,22 @@ def _fit(
     model: nn.Module,
     name: str,
     n_train: int,
-    batch: int,
-    epochs: int,
-    lr: float,
     settings: TrainSettings,
     batch_loss: Any,
     val_loss: Any,
     progress: bool,
     device: torch.device,
 ) -> TrainingLog:
-    """Adam with cosine decay and early stopping; keeps the best validation state."""
+    """Adam with cosine decay and early stopping; keeps the best validation state.
+
+    ``name`` is the network's (``dynamics``, ``policy``, ``barrier``): its batch size,
+    epochs and learning rate are ``settings.<name>_batch``, ``_epochs``, ``_lr``.
+    """
     from tqdm.auto import tqdm
+
+    batch = int(getattr(settings, f"{name}_batch"))
+    epochs = int(getattr(settings, f"{name}_epochs"))
+    lr = float(getattr(settings, f"{name}_lr"))
 
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=lr)
@@ -269,9 +274,6 @@ def train_dynamics(
         model,
         "dynamics",
         len(x),
-        settings.dynamics_batch,
-        settings.dynamics_epochs,
-        settings.dynamics_lr,
         settings,
         batch_loss,
         val_loss,
@@ -337,9 +339,6 @@ def train_policy(
         model,
         "policy",
         len(x),
-        settings.policy_batch,
-        settings.policy_epochs,
-        settings.policy_lr,
         settings,
         batch_loss,
         val_loss,
@@ -490,9 +489,6 @@ def train_barrier(
         model,
         "barrier",
         len(tr),
-        settings.barrier_batch,
-        settings.barrier_epochs,
-        settings.barrier_lr,
         settings,
         batch_loss,
         val_loss,
