@@ -30,11 +30,18 @@ def p_q(
     return p, q
 
 
-def soft_min_value(h: np.ndarray, beta: float) -> float:
-    """``−(1/β) log Σ exp(−β h_i)`` of a (k,) array (``soft_min`` without gradients)."""
+def _soft_min_parts(h: np.ndarray, beta: float) -> tuple[float, np.ndarray]:
+    """The soft-min value and its weights ``softmax(−β h)`` of a (k,) array."""
     a = [-beta * hi for hi in np.asarray(h, dtype=float).reshape(-1).tolist()]
     amax = max(a)
-    return -(amax + math.log(sum(math.exp(ai - amax) for ai in a))) / beta
+    e = [math.exp(ai - amax) for ai in a]
+    total = sum(e)
+    return -(amax + math.log(total)) / beta, np.array(e) / total
+
+
+def soft_min_value(h: np.ndarray, beta: float) -> float:
+    """``−(1/β) log Σ exp(−β h_i)`` of a (k,) array (``soft_min`` without gradients)."""
+    return _soft_min_parts(h, beta)[0]
 
 
 def soft_min(rows: BarrierRows, beta: float) -> BarrierRows:
@@ -47,12 +54,7 @@ def soft_min(rows: BarrierRows, beta: float) -> BarrierRows:
     h = rows.h
     if h.shape[0] == 1:
         return rows
-    a = [-beta * hi for hi in h.tolist()]
-    amax = max(a)
-    e = [math.exp(ai - amax) for ai in a]
-    total = sum(e)
-    w = np.array(e) / total
-    value = -(amax + math.log(total)) / beta
+    value, w = _soft_min_parts(h, beta)
     return BarrierRows(
         h=np.array([value]), dh_dx=(w @ rows.dh_dx)[None, :], dh_du=(w @ rows.dh_du)[None, :]
     )
