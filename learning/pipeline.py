@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from safefilter.filter import ICBFFilter
-from safefilter.integral_law import TrackingLaw
+from safefilter.oracle import oracle_filter
 from safefilter.simulation import simulate, trajectory_metrics
 from safefilter.torch_models import TorchPolicy
 
@@ -143,20 +143,13 @@ def rollout_errors(run: LearnedRun, preset: Preset, seed: int) -> dict[str, Any]
 
 def _oracle(system: Any, policy: Any, preset: Preset) -> ICBFFilter:
     ev = preset.evaluation
-    try:
-        barrier = system.analytic_barrier(alpha=ev.oracle_alpha)
-    except TypeError:
-        barrier = system.analytic_barrier()
-    law = TrackingLaw(policy, system.dynamics, ev.gain)
-    return ICBFFilter(
-        system.dynamics,
-        barrier,
-        law,
+    return oracle_filter(
+        system,
+        policy,
         dt=preset.data.dt,
+        alpha=ev.oracle_alpha,
         gamma=ev.oracle_gamma,
-        mode="qp",
-        input_set=system.input_set,
-        barrier_guard=True,
+        gain=ev.gain,
     )
 
 

@@ -37,6 +37,7 @@ import numpy as np
 from ..benchmark import run_method, write_report
 from ..filter import ICBFFilter
 from ..integral_law import TrackingLaw
+from ..oracle import oracle_filter
 from ..supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from ..systems.base import position_index
 from ..systems.registry import make_system
@@ -90,20 +91,11 @@ def _supervise(system: Any, filt: ICBFFilter, policy: GoalSwitchingPolicy, dt: f
 def _oracle_controller(
     system: Any, system_name: str, policy: Any, dt: float, sup: bool, gain: float = 10.0
 ) -> Any:
-    """The ICBF filter with the true model and the analytic barrier around ``policy``
-    (with the deadlock supervisor when ``sup``): the oracle rows."""
+    """The oracle rows' controller around ``policy`` (with the deadlock supervisor when
+    ``sup``): ``safefilter.oracle.oracle_filter`` with ORACLE_SETTINGS."""
     cfg = ORACLE_SETTINGS.get(system_name, dict(gamma=5.0))
-    barrier = (
-        system.analytic_barrier(alpha=cfg["alpha"]) if "alpha" in cfg else system.analytic_barrier()
-    )
-    filt = ICBFFilter(
-        system.dynamics,
-        barrier,
-        TrackingLaw(policy, system.dynamics, gain),
-        dt=dt,
-        gamma=cfg["gamma"],
-        input_set=system.input_set,
-        barrier_guard=True,
+    filt = oracle_filter(
+        system, policy, dt=dt, alpha=cfg.get("alpha"), gamma=cfg["gamma"], gain=gain
     )
     return _supervise(system, filt, policy, dt) if sup else filt.step
 
