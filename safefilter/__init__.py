@@ -22,6 +22,7 @@ from .filter import FilterResult, ICBFFilter
 from .icbf import p_q, soft_min
 from .integral_law import SimpleTrackingLaw, TrackingLaw, policy_jacobian
 from .integrators import euler_step, rk4_step
+from .oracle import oracle_filter
 from .protocols import Barrier, BarrierRows, ClassK, Dynamics, IntegralLaw, Policy
 from .sets import Ball, Box
 from .simulation import Metrics, Trajectory, simulate, trajectory_metrics
@@ -41,6 +42,7 @@ from .systems import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "oracle_filter",
     "AdaptiveCruiseControl",
     "Ball",
     "Barrier",
