@@ -182,6 +182,10 @@ class ICBFFilter:
         self.solver_options = dict(solver_options or {})
         self.input_set = input_set
         self.barrier_guard = bool(barrier_guard)
+        # the guard needs values only: the barrier's own value path when it has one
+        self._barrier_values = getattr(barrier, "values", None) or (
+            lambda x, u: barrier.rows(x, u).h
+        )
         if input_set is not None:
             self._u_center = np.asarray(input_set.center, dtype=float)
             self._u_radius = float(input_set.radius)
@@ -323,13 +327,10 @@ class ICBFFilter:
         out of the barrier's safe set at the current state (or deeper, if already out)."""
         threshold = min(0.0, float(np.min(h_now)))
 
-        values = getattr(self.barrier, "values", None)
+        values = self._barrier_values
 
         def ok(candidate: np.ndarray) -> bool:
-            h = np.asarray(
-                values(x, candidate) if values is not None else self.barrier.rows(x, candidate).h,
-                dtype=float,
-            )
+            h = np.asarray(values(x, candidate), dtype=float)
             return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= threshold
 
         if ok(u_next):
