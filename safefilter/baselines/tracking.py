@@ -49,7 +49,7 @@ import numpy as np
 
 from solvers.exceptions import ProblemError, SolverNotFoundError
 
-from ..systems.quadrotor import attitude_inputs
+from ..systems.quadrotor import INNER_LOOP_GAINS, attitude_inputs
 
 __all__ = [
     "BaselineInfo",
@@ -247,17 +247,7 @@ class QuadrotorVelocityTracker:
         x = np.asarray(x, dtype=float)
         pdot = np.asarray(sysm.velocity(x), dtype=float)
         a = self.a_max * np.tanh(self.k_v * (np.asarray(w, dtype=float) - pdot) / self.a_max)
-        return attitude_inputs(
-            sysm,
-            x,
-            a,
-            k_a=self.k_a,
-            k_w=self.k_w,
-            k_y=self.k_y,
-            k_r=self.k_r,
-            thrust_max=self.thrust_max,
-            u_max=self.u_max,
-        )
+        return attitude_inputs(sysm, x, a, **{k: getattr(self, k) for k in INNER_LOOP_GAINS})
 
 
 def make_tracker(system: Any) -> VehicleVelocityTracker | QuadrotorVelocityTracker:

@@ -418,6 +418,10 @@ def _smooth_radial_saturation(v: np.ndarray, radius: float) -> np.ndarray:
     return v * (radius / math.sqrt(radius * radius + float(v @ v)))
 
 
+INNER_LOOP_GAINS = ("k_a", "k_w", "k_y", "k_r", "thrust_max", "u_max")
+"""The keyword arguments of ``attitude_inputs``: controllers that use it carry them as fields."""
+
+
 def attitude_inputs(
     system: Any,
     x: np.ndarray,
@@ -513,17 +517,7 @@ class QuadrotorGoToGoal:
         e = x[:3] - sysm.goal
         pd = sysm.velocity(x)
         a = self.a_max * np.tanh((-self.k_p * e - self.k_d * pd) / self.a_max)
-        return attitude_inputs(
-            sysm,
-            x,
-            a,
-            k_a=self.k_a,
-            k_w=self.k_w,
-            k_y=self.k_y,
-            k_r=self.k_r,
-            thrust_max=self.thrust_max,
-            u_max=self.u_max,
-        )
+        return attitude_inputs(sysm, x, a, **{k: getattr(self, k) for k in INNER_LOOP_GAINS})
 
     def jacobian(self, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
         """∂π/∂x (4, n) by central differences (step ``eps``)."""
