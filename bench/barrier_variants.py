@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 
-from learning.checkpoints import load_run
+from learning.checkpoints import load_run, save_network
 from learning.data import angle_indices, atomic_write_json, labelled_samples, load_dataset, rng_for
 from learning.learned_filter import filter_from_run
 from learning.presets import Preset
@@ -62,9 +62,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def evaluate_variant(
-    run_dir: Path, name: str, labelled: int | None, gammas: tuple[float, ...]
+    run_dir: Path,
+    name: str,
+    labelled: int | None,
+    gammas: tuple[float, ...],
+    train_gamma: float | None = None,
+    checkpoint: Path | None = None,
 ) -> dict[str, Any]:
-    """Train the variant's h_θ and score it (see the module docstring)."""
+    """Train the variant's h_θ (ICBF term with γ₀ = ``train_gamma``, default the run's)
+    and score it (see the module docstring); the network is saved to ``checkpoint``."""
     torch.set_num_threads(1)
     run = load_run(run_dir)
     preset = Preset.from_dict(run.config["preset_settings"])
@@ -85,13 +91,14 @@ def evaluate_variant(
         if settings.barrier_shaping > 0
         else None
     )
+    train_gamma = run.gamma if train_gamma is None else float(train_gamma)
     start = time.perf_counter()
     barrier, log = train_barrier(
         data,
         run.dynamics.requires_grad_(False),
         run.policy.requires_grad_(False),
         settings,
-        run.gamma,
+        train_gamma,
         run.gain,
         angle_indices(run.system),
         0,
@@ -100,6 +107,8 @@ def evaluate_variant(
         shaping=shaping,
     )
     seconds = time.perf_counter() - start
+    if checkpoint is not None:
+        save_network(barrier, checkpoint, {"variant": name, "train_gamma": train_gamma})
     trained = dataclasses.replace(run, barrier=barrier.requires_grad_(False))
     starts = run.system.sample_initial_states(
         preset.evaluation.n_starts, rng_for(int(run.config["seed"]), "eval")
@@ -129,6 +138,7 @@ def evaluate_variant(
     return {
         "variant": name,
         "settings": VARIANTS[name],
+        "train_gamma": train_gamma,
         "labelled_samples": int(len(data["safe"])),
         "train_seconds": seconds,
         "epochs": len(log.rows),
@@ -143,16 +153,28 @@ def main() -> None:
     p.add_argument("run", type=Path)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=sorted(VARIANTS))
     p.add_argument("--labelled", type=int, default=None, help="fresh D_h of this size")
-    p.add_argument("--gammas", type=float, nargs="+", default=[1.0])
+    p.add_argument("--gammas", type=float, nargs="+", default=[1.0], help="filter γ₀ values")
+    p.add_argument(
+        "--train-gamma", type=float, default=None, help="γ₀ of the ICBF loss term (the run's)"
+    )
     p.add_argument("--out", type=Path, default=Path("out/barrier_variants"))
     opts = p.parse_args()
     for name in opts.variants:
         tag = f"{name}-{opts.labelled}" if opts.labelled else name
+        if opts.train_gamma is not None:
+            tag += f"-g{opts.train_gamma:g}"
         path = opts.out / f"{tag}.json"
         if path.exists():
             print(f"{tag}: done ({path})")
             continue
-        result = evaluate_variant(opts.run, name, opts.labelled, tuple(opts.gammas))
+        result = evaluate_variant(
+            opts.run,
+            name,
+            opts.labelled,
+            tuple(opts.gammas),
+            opts.train_gamma,
+            opts.out / f"{tag}_barrier",
+        )
         opts.out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(path, result)
         print(json.dumps(result))

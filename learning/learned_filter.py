@@ -173,7 +173,9 @@ def filter_from_run(
     """The learned filter of a ``LearnedRun`` (its dt, γ and K unless overridden).
 
     ``barrier="structured"`` uses ``learning.shaping.StructuredBarrier`` on F_θ
-    (γ₀ = STRUCTURED_GAMMA unless overridden) instead of the neural h_θ.
+    (γ₀ = STRUCTURED_GAMMA unless overridden) instead of the neural h_θ. Both run
+    with the input-set and barrier guards; the neural h_θ also with the look-ahead
+    guard (``ICBFFilter(lookahead_guard=True)``, backup input the centre of U).
     """
     gamma = STRUCTURED_GAMMA if barrier == "structured" else run.gamma
     options = {
@@ -182,6 +184,8 @@ def filter_from_run(
         "gain": run.gain,
         "input_set": run.system.input_set,  # U is known: guard the discrete step
         "barrier_guard": True,  # and keep each input step inside {h(x, ·) ≥ 0}
+        # the neural h_θ's wall is thinner than one step: check the predicted state too
+        "lookahead_guard": barrier == "network",
         **filter_options,
     }
     return filter_from_modules(

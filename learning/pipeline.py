@@ -73,6 +73,14 @@ def _init_run(run_dir: Path, system_name: str, preset: Preset, seed: int) -> Any
                 f"{path} belongs to system={config['system']['name']!r}, "
                 f"preset={config.get('preset')!r}, seed={config['seed']}; use another --out"
             )
+        changed = _changed_settings(Preset.from_dict(config["preset_settings"]), preset)
+        if changed:
+            from solvers.exceptions import ProblemError
+
+            raise ProblemError(
+                f"{path} was made with other {preset.name!r} preset settings ({', '.join(changed)}:"
+                " the preset changed since); use another --out"
+            )
         return system_from_spec(config["system"], seed=seed)
     system = make_system(system_name, seed=seed)
     ev = preset.evaluation
@@ -91,6 +99,17 @@ def _init_run(run_dir: Path, system_name: str, preset: Preset, seed: int) -> Any
         },
     )
     return system
+
+
+def _changed_settings(old: Preset, new: Preset) -> list[str]:
+    """``group.field old → new`` for every setting that differs between two presets."""
+    a, b = old.as_dict(), new.as_dict()
+    return [
+        f"{group}.{key} {a[group][key]!r} → {b[group][key]!r}"
+        for group in ("data", "train", "evaluation")
+        for key in b[group]
+        if a[group].get(key) != b[group][key]
+    ]
 
 
 def datagen_step(

@@ -301,6 +301,7 @@ PRESETS: dict[str, Preset] = {
             n_labelled=6000,
             n_labelled_test=3000,
             shard_size=30,
+            state_margin=0.03,
         ),
         train=TrainSettings(
             dynamics_epochs=60,
@@ -317,9 +318,17 @@ PRESETS: dict[str, Preset] = {
     # 10,000. Measured on the vehicle (paper loss, same F_θ and π_θ): 10,000 samples
     # give h_θ 97.5% held-out sign accuracy (98.2% after 1,500 epochs: it overfits
     # from epoch ~170), 100,000 give 99.5%, the learning issue's target.
+    #
+    # [choice] Both presets label a position safe only with 3 cm of clearance
+    # (state_margin). A hinge-trained h_θ places its zero level set within ~1–2 cm of
+    # the labels' boundary, on either side; with the margin it stays outside the true
+    # obstacles, and the filter's look-ahead guard keeps the state on its safe side.
+    # Measured on the vehicle (paper preset, same F_θ and π_θ): without the margin
+    # 24/100 trajectories enter an obstacle (with the look-ahead guard too, ≤ 2 cm
+    # deep); with it 0/100, min clearance 1.1 cm.
     "paper": Preset(
         name="paper",
-        data=DataSettings(n_labelled=100_000),
+        data=DataSettings(n_labelled=100_000, state_margin=0.03),
         train=TrainSettings(
             dynamics_epochs=60,
             dynamics_batch=1024,

@@ -34,6 +34,7 @@ from solvers.exceptions import ProblemError
 
 from .class_k import as_class_k
 from .icbf import p_q, soft_min
+from .integrators import rk4_step
 from .protocols import BarrierRows
 
 __all__ = ["ICBFFilter", "FilterResult"]
@@ -120,6 +121,23 @@ class ICBFFilter:
         structured filter with the supervisor touched an obstacle on 2 of 100 vehicle
         starts without it). Costs one barrier evaluation per step: ``barrier.values(x,
         u) -> (k,)`` where the barrier has it (values only), else ``barrier.rows``.
+    lookahead_guard : bool
+        When True, the step is also checked in discrete time: with the filter's own
+        model, ``x⁺ = RK4(F, x, u_next, Δt)``, it must keep ``min_i h_i(x⁺, u_next) ≥ 0``
+        (and, with ``barrier_guard``, pass that guard's test at x). A step
+        that does not is moved toward the backup input u_b (``backup_input``, default
+        the centre of ``input_set``) by bisection, to the first fraction that passes,
+        or to u_b itself when none does; the result says ``guarded``. [choice] A
+        learned h_θ trained on labels is flat on the safe set and falls to zero in a
+        wall narrower than one step (measured: ~2 cm against 4.5 cm per Δt on the
+        vehicle), so q < 0 until the state is already inside; the continuous-time
+        condition cannot see that wall, one predicted step can. The predicted state must
+        be safe even when (x, u) is not (h < 0 by the model's error): the guard then
+        steers back, or stops at u_b; a relaxed test, as the barrier guard's, let the
+        learned vehicle creep 6 mm into an obstacle (measured). For the vehicle u_b = 0
+        stops the car (x⁺ = x). Costs one RK4 step of F and one barrier value per step.
+    backup_input : (m,) array or None
+        u_b for ``lookahead_guard``; None is the centre of ``input_set``.
     """
 
     def __init__(
@@ -144,6 +162,8 @@ class ICBFFilter:
         solver_options: dict[str, Any] | None = None,
         input_set: Any = None,
         barrier_guard: bool = False,
+        lookahead_guard: bool = False,
+        backup_input: Any = None,
     ) -> None:
         if mode not in MODES:
             raise ProblemError(f"mode must be one of {MODES}, got {mode!r}")
@@ -182,6 +202,18 @@ class ICBFFilter:
         self.solver_options = dict(solver_options or {})
         self.input_set = input_set
         self.barrier_guard = bool(barrier_guard)
+        self.lookahead_guard = bool(lookahead_guard)
+        self._backup: np.ndarray | None = None
+        if backup_input is not None:
+            self._backup = np.asarray(backup_input, dtype=float).reshape(-1)
+            if not np.all(np.isfinite(self._backup)):
+                raise ProblemError(f"backup_input must be finite, got {self._backup}")
+        elif input_set is not None:
+            self._backup = np.asarray(input_set.center, dtype=float).reshape(-1)
+        if self.lookahead_guard and self._backup is None:
+            raise ProblemError(
+                "lookahead_guard=True needs a backup input: pass backup_input (m,) or input_set"
+            )
         # the guard needs values only: the barrier's own value path when it has one
         self._barrier_values = getattr(barrier, "values", None) or (
             lambda x, u: barrier.rows(x, u).h
@@ -301,6 +333,9 @@ class ICBFFilter:
         if self.barrier_guard:
             u_next, shortened = self._barrier_guard(x, u, u_next, rows.h)
             guarded = guarded or shortened
+        if self.lookahead_guard:
+            u_next, backed_off = self._lookahead_guard(x, u_next, rows.h)
+            guarded = guarded or backed_off
         elapsed = time.perf_counter() - start
         return u_next, FilterResult(u_next, v, rows.h, p, q, phi, sol, elapsed, guarded)
 
@@ -343,6 +378,41 @@ class ICBFFilter:
             else:
                 hi = mid
         return u + lo * step, True
+
+    def _lookahead_guard(
+        self, x: np.ndarray, u_next: np.ndarray, h_now: np.ndarray
+    ) -> tuple[np.ndarray, bool]:
+        """Move ``u_next`` toward u_b (bisection on s ∈ [0, 1]) until the predicted
+        state is safe, ``min_i h_i(x⁺, u) ≥ 0`` (see the class doc)."""
+        values, dyn, dt = self._barrier_values, self.dynamics, self.dt
+        # with the barrier guard, the candidate must also pass its test at x
+        now = min(0.0, float(np.min(h_now))) if self.barrier_guard else -math.inf
+
+        def ok(candidate: np.ndarray) -> bool:
+            h_next = np.asarray(values(rk4_step(dyn, x, candidate, dt), candidate), dtype=float)
+            if not (np.all(np.isfinite(h_next)) and float(np.min(h_next)) >= 0.0):
+                return False
+            if now == -math.inf:
+                return True
+            h = np.asarray(values(x, candidate), dtype=float)
+            return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= now
+
+        if ok(u_next):
+            return u_next, False
+        backup = self._backup
+        assert backup is not None  # checked in __init__
+        if self._m is not None and backup.shape != (self._m,):
+            raise ProblemError(f"backup_input must have shape ({self._m},), got {backup.shape}")
+        if not ok(backup):
+            return backup.copy(), True
+        toward, lo, hi = backup - u_next, 0.0, 1.0
+        for _ in range(self.GUARD_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            if ok(u_next + mid * toward):
+                hi = mid
+            else:
+                lo = mid
+        return u_next + hi * toward, True
 
     GUARD_BISECTIONS = 12
     """Bisection steps of the barrier guard (the step is kept to within 2⁻¹² of the largest

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -348,3 +350,87 @@ def test_barrier_guard_keeps_the_new_input_in_the_safe_set_and_says_so() -> None
     )
     _, res = calm.step(np.array([0.9, 0.9, 0.0]), np.zeros(2))
     assert not res.guarded
+
+
+class _WallBarrier:
+    """h(x, u) = clip(k(1 − x₀), −δ, δ) for ẋ = u: flat (δ) on x₀ < 1 − δ/k and a wall
+    of width 2δ/k at x₀ = 1, much narrower than one step at speed 1 (the shape of a
+    hinge-trained h_θ). Values and exact gradients; ∂h/∂u = 0, so the
+    continuous-time condition never acts before the wall."""
+
+    def __init__(self, k: float = 1e3, delta: float = 0.02) -> None:
+        self.k, self.delta = k, delta
+
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.array([np.clip(self.k * (1.0 - x[0]), -self.delta, self.delta)])
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> sf.BarrierRows:
+        h = self.values(x, u)
+        inside = abs(self.k * (1.0 - x[0])) < self.delta
+        return sf.BarrierRows(
+            h, np.array([[-self.k if inside else 0.0, 0.0]]), np.zeros((1, u.size))
+        )
+
+
+def _run_into_wall(lookahead: bool, steps: int = 60) -> tuple[np.ndarray, int]:
+    """ẋ = u in the plane, a law driving u to (1, 0) m/s toward the wall at x₀ = 1 from
+    x₀ = 0; returns the states and the number of guarded steps."""
+
+    def law(x: np.ndarray, u: np.ndarray, f: Any = None) -> np.ndarray:
+        return 10.0 * (np.array([1.0, 0.0]) - u)
+
+    filt = sf.ICBFFilter(
+        lambda x, u: np.asarray(u, dtype=float),
+        _WallBarrier(),
+        law,
+        dt=0.1,
+        gamma=1.0,
+        mode="closed_form",
+        input_set=sf.Ball(np.zeros(2), 2.0),
+        barrier_guard=True,
+        lookahead_guard=lookahead,
+    )
+    x, u, states, guarded = np.zeros(2), np.zeros(2), [], 0
+    for _ in range(steps):
+        u, res = filt.step(x, u)
+        guarded += res.guarded
+        x = x + 0.1 * u  # the plant is the model: ẋ = u, exact over a step
+        states.append(x.copy())
+    return np.array(states), guarded
+
+
+def test_lookahead_guard_stops_before_a_wall_the_continuous_condition_cannot_see() -> None:
+    """Without the look-ahead the state runs through the wall (x₀ > 1: h < 0); with it
+    every visited state keeps h ≥ 0 (x₀ ≤ 1), the car stops within one step of the
+    wall instead of short of it by more (it may go up to the wall's safe side), and
+    the backing-off steps say ``guarded``."""
+    plain, _ = _run_into_wall(False)
+    assert plain[:, 0].max() > 1.5
+    safe, guarded = _run_into_wall(True)
+    barrier = _WallBarrier()
+    assert all(barrier.values(x, np.zeros(2))[0] >= 0.0 for x in safe)
+    assert safe[:, 0].max() <= 1.0 + 1e-12
+    assert safe[-1, 0] > 1.0 - 0.1 - 0.02  # stopped at most one step short of the wall
+    assert guarded > 0
+
+
+def test_lookahead_guard_takes_the_backup_when_nothing_passes_and_needs_one() -> None:
+    """With a drift ẋ = u + (1, 0) next to the wall, no input keeps x⁺ on the safe side,
+    not even u_b: the step returns u_b itself, flagged ``guarded``. Without input_set
+    or backup_input the option is refused at construction."""
+    drift = np.array([1.0, 0.0])
+    filt = sf.ICBFFilter(
+        lambda x, u: np.asarray(u, dtype=float) + drift,
+        _WallBarrier(),
+        lambda x, u, f=None: np.array([10.0, 0.0]),
+        dt=0.1,
+        mode="closed_form",
+        lookahead_guard=True,
+        backup_input=np.array([0.0, 0.0]),
+    )
+    u_next, res = filt.step(np.array([1.0 - 1e-5, 0.0]), np.array([1.0, 0.0]))
+    assert res.guarded and np.array_equal(u_next, np.zeros(2))
+    with pytest.raises(ProblemError, match="backup input"):
+        sf.ICBFFilter(
+            lambda x, u: u, _WallBarrier(), lambda x, u, f=None: u, dt=0.1, lookahead_guard=True
+        )

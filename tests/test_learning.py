@@ -211,6 +211,32 @@ def test_data_generation_deterministic_resumable_and_correct(tmp_path):
     np.testing.assert_array_equal(load_dataset(shard)["states"], before["states"])
 
 
+def test_a_run_folder_refuses_a_preset_whose_settings_changed(tmp_path):
+    """A run folder records its preset's settings; the same preset name with other
+    settings (the preset changed since) must not mix old data with new labels."""
+    from learning.pipeline import _init_run
+
+    small = get_preset("small")
+    _init_run(tmp_path, "vehicle", small, 0)
+    _init_run(tmp_path, "vehicle", small, 0)  # the same settings: accepted
+    changed = small.replace(data={"state_margin": 0.05})
+    with pytest.raises(ProblemError, match=r"data\.state_margin 0\.03 → 0\.05"):
+        _init_run(tmp_path, "vehicle", changed, 0)
+
+
+def test_labels_keep_the_state_margin_and_the_input_margin():
+    """Safe iff clearance > state_margin and ‖u‖ ≤ r_U − input_margin (independent check)."""
+    vehicle = Vehicle()
+    settings = get_preset("paper").data
+    assert settings.state_margin == 0.03
+    s = labelled_samples(vehicle, 4000, settings, rng_for(0, "D_h", 0))
+    clearance = vehicle.obstacles.clearance(s["states"][:, :2])
+    norms = np.linalg.norm(s["inputs"], axis=1)
+    expected = (clearance > 0.03) & (norms <= 0.5 - settings.input_margin)
+    assert np.array_equal(s["safe"], expected)
+    assert np.any((clearance > 0) & (clearance <= 0.03))  # the band is sampled, and unsafe
+
+
 def test_labelled_samples_are_dense_near_boundaries():
     vehicle = Vehicle()
     s = labelled_samples(vehicle, 4000, TINY.data, rng_for(0, "D_h", 0))

@@ -13,7 +13,8 @@ so an interrupted run resumes. Methods (``--methods``, default all available):
 - ``learned-cf``, ``learned-qp``, ``learned-qp-osqp``, ``learned-paper`` (and
   ``+sup`` each): the learned filter (the paper's neural h_θ) from ``--run``
   (closed form; QP with the default back-end, daqp_direct; QP with OSQP
-  direct; the paper's literal input update);
+  direct; the paper's literal input update), with the look-ahead guard
+  (``ICBFFilter(lookahead_guard=True)``);
 - ``learned-struct-cf``, ``learned-struct-qp`` (and ``+sup``): the same with
   the structured barrier built from the geometry and F_θ
   (``learning.shaping.StructuredBarrier``, γ₀ = 5);
@@ -167,6 +168,7 @@ def build(
             TrackingLaw(pol, dyn, run.gain),
             input_set=system.input_set,
             barrier_guard=True,
+            lookahead_guard=not structured,  # as learning.learned_filter.filter_from_run
             **opts,
         )
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
