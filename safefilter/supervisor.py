@@ -282,7 +282,9 @@ class DeadlockSupervisor:
             else float(np.linalg.norm(p - self._last_position))
         )
         self._last_position = p
-        correcting = float(np.abs(res.v).max()) > self.v_tol
+        # the filter is holding the state back: its correction, or a guard that shortened
+        # the step (the look-ahead guard stops the car with v = 0)
+        correcting = float(np.abs(res.v).max()) > self.v_tol or bool(getattr(res, "guarded", False))
         goal = np.asarray(self.policy.base_goal, dtype=float)
         near_goal = float(np.linalg.norm(p[: goal.size] - goal)) < self.near_goal
         blocked = correcting or (near_goal and self.escape_near_goal)

@@ -75,6 +75,42 @@ def test_stall_in_front_of_obstacle_triggers_escape_and_stays_safe() -> None:
     assert m.collisions == 0 and m.input_violations == 0
 
 
+class _FlatWallBarrier:
+    """h = clip(k · clearance(p), −δ, δ): flat away from the obstacles, a wall of
+    2δ/k = 4 mm at them (a hinge-trained h_θ's shape), so v* = 0 everywhere."""
+
+    def __init__(self, vehicle: sf.Vehicle, k: float = 10.0, delta: float = 0.02) -> None:
+        self.vehicle, self.k, self.delta = vehicle, k, delta
+
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        c = float(self.vehicle.obstacles.clearance(x[:2]))
+        return np.array([np.clip(self.k * (c - 0.01), -self.delta, self.delta)])
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> sf.BarrierRows:
+        return sf.BarrierRows(self.values(x, u), np.zeros((1, 3)), np.zeros((1, 2)))
+
+
+def test_a_stall_held_by_the_lookahead_guard_alone_triggers_an_escape() -> None:
+    """The look-ahead guard stops the car in front of the obstacle with v = 0 (the QP
+    never acts on a flat barrier); the supervisor must count that as blocked."""
+    veh = sf.Vehicle()
+    policy = GoalSwitchingPolicy(sf.VehicleGoToGoal())
+    filt = sf.ICBFFilter(
+        veh.dynamics,
+        _FlatWallBarrier(veh),
+        sf.TrackingLaw(policy, veh.dynamics),
+        dt=0.1,
+        mode="closed_form",
+        input_set=veh.input_set,
+        lookahead_guard=True,
+    )
+    sup = DeadlockSupervisor(veh, filt, policy, dt=0.1)
+    x0 = np.array([0.25, 0.85, -math.pi / 2])  # the obstacle head-on, the goal behind it
+    traj = sf.simulate(veh, sup, x0, horizon=6.0, dt=0.1)
+    assert sup.escapes >= 1
+    assert sf.trajectory_metrics(veh, traj).collisions == 0
+
+
 def test_supervisor_improves_success_over_plain_filter_on_seeded_starts() -> None:
     veh, filt, _, sup = _supervised()
     plain = sf.ICBFFilter(
