@@ -12,6 +12,11 @@ Usage::
     python bench/barrier_variants.py runs/vehicle-paper --variants paper long \\
         --out out/barrier_variants
 
+Each variant's closed loop is run at every ``--gammas`` γ₀, without and with the
+look-ahead guard (``γ₀`` and ``γ₀+lookahead`` in ``closed_loop_by_gamma``);
+``--train-gamma`` sets the γ₀ of the ICBF loss term (default: the run's), and the
+trained h_θ is saved beside the result (``OUT/<tag>_barrier.pt``).
+
 Variants (``VARIANTS``, changes to the run's own training settings): ``paper``
 (none), ``long`` (1,500 epochs, no early stopping), ``epochs300`` (300 epochs,
 patience 60: today's paper preset), ``shaped`` (+ the structured target, α = 10,
@@ -115,26 +120,29 @@ def evaluate_variant(
     )
     loops = {}
     for gamma in gammas:
-        success = collisions = colliding = 0
-        for x0 in starts:
-            filt = filter_from_run(trained, mode="closed_form", gamma=gamma)
-            traj = simulate(
-                run.system,
-                filt,
-                x0,
-                horizon=preset.evaluation.horizon,
-                dt=run.dt,
-                goal_tolerance=preset.evaluation.goal_tolerance,
-            )
-            met = trajectory_metrics(run.system, traj)
-            success += met.success
-            collisions += met.collisions
-            colliding += met.collisions > 0
-        loops[str(gamma)] = {
-            "success": int(success),
-            "collision_steps": int(collisions),
-            "collision_trajectories": int(colliding),
-        }
+        for lookahead in (False, True):
+            success = collisions = colliding = 0
+            for x0 in starts:
+                filt = filter_from_run(
+                    trained, mode="closed_form", gamma=gamma, lookahead_guard=lookahead
+                )
+                traj = simulate(
+                    run.system,
+                    filt,
+                    x0,
+                    horizon=preset.evaluation.horizon,
+                    dt=run.dt,
+                    goal_tolerance=preset.evaluation.goal_tolerance,
+                )
+                met = trajectory_metrics(run.system, traj)
+                success += met.success
+                collisions += met.collisions
+                colliding += met.collisions > 0
+            loops[f"{gamma}{'+lookahead' if lookahead else ''}"] = {
+                "success": int(success),
+                "collision_steps": int(collisions),
+                "collision_trajectories": int(colliding),
+            }
     return {
         "variant": name,
         "settings": VARIANTS[name],
