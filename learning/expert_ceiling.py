@@ -7,7 +7,7 @@ true system from the run's evaluation starts, *without obstacles*, with
 - the expert itself (inputs as it plans them: unbounded, unless the run's
   ``expert_input_set``),
 - the expert with its inputs saturated exactly as π_θ's are
-  (``r·tanh(‖u‖/r)·u/‖u‖``, r = policy_saturation·r_U),
+  (``learning.networks.soft_knee_saturation``, the radius and knee of π_θ),
 - π_θ itself,
 
 and reports each one's success (position within the goal tolerance before T)
@@ -37,12 +37,17 @@ from .presets import Preset
 __all__ = ["saturate", "goal_reaching", "expert_ceiling", "main"]
 
 
-def saturate(u: np.ndarray, radius: float) -> np.ndarray:
-    """Smooth radial saturation ``r·tanh(‖u‖/r)·u/‖u‖`` (π_θ's, PolicyNet)."""
-    norm = float(np.linalg.norm(u))
-    if norm == 0.0:
+def saturate(u: np.ndarray, radius: float, knee: float = 0.0) -> np.ndarray:
+    """π_θ's radial saturation of one input u (m,) (``soft_knee_saturation``: untouched
+    up to ‖u‖ = knee·r, then bent smoothly toward r; knee 0 is r·tanh(‖u‖/r))."""
+    import torch
+
+    from .networks import soft_knee_saturation
+
+    if not math.isfinite(radius):
         return u
-    return u * (radius * math.tanh(norm / radius) / norm)
+    z = torch.as_tensor(np.asarray(u, dtype=float)[None])
+    return soft_knee_saturation(z, radius, knee)[0].numpy()
 
 
 def goal_reaching(
@@ -93,8 +98,10 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
     ev, data = preset.evaluation, preset.data
     count = ev.n_starts if starts is None else int(starts)
     x0s = run.system.sample_initial_states(count, rng_for(int(run.config["seed"]), "eval"))
-    sat = preset.train.policy_saturation
-    radius = (sat if sat is not None else math.inf) * float(run.system.input_set.radius)
+    # π_θ's own saturation (its checkpoint), so older runs are scored as they were trained
+    sat: Any = run.policy.saturation
+    radius = math.inf if sat is None else float(sat)
+    knee = float(getattr(run.policy, "saturation_knee", 0.0))
     expert = NMPC(
         run.system,
         dt=data.dt,
@@ -123,7 +130,7 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
     rows = {
         "expert": goal_reaching(controller=plan, reset=expert.reset, desc="expert", **common),
         "expert, saturated like π_θ": goal_reaching(
-            controller=lambda x, u: saturate(plan(x, u), radius),
+            controller=lambda x, u: saturate(plan(x, u), radius, knee),
             reset=expert.reset,
             desc="expert saturated",
             **common,
@@ -134,6 +141,7 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
         "run": str(run_dir),
         "system": run.system.name,
         "saturation_radius": radius,
+        "saturation_knee": knee,
         "obstacles": "ignored (free space)",
         "rows": rows,
     }

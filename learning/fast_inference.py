@@ -162,6 +162,7 @@ class NumpyPolicy:
         self.out_mean = module.out_mean.detach().double().numpy().copy()
         self.out_std = module.out_std.detach().double().numpy().copy()
         self.saturation = None if module.saturation is None else float(module.saturation)
+        self.knee = float(getattr(module, "saturation_knee", 0.0))
         self._key: bytes | None = None
         self._last: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
 
@@ -181,12 +182,17 @@ class NumpyPolicy:
         J = (self.out_std[:, None] * Jy) @ Jz
         if self.saturation is None:
             return raw, J
-        # π = g(‖z‖) z with g(s) = r tanh(s/r)/s; ∂π/∂z = g I + g'(s) z zᵀ/s
+        # π = g(s) z, s = ‖z‖, g = ψ(s)/s (learning.networks.soft_knee_saturation);
+        # ∂π/∂z = g I + g'(s) z zᵀ/s, g' = (ψ'(s) s − ψ(s))/s²
         r = self.saturation
+        a = self.knee * r
         s = float(np.sqrt(raw @ raw + 1e-12))
-        t = np.tanh(s / r)
-        g = r * t / s
-        dg = ((1.0 - t * t) * s - r * t) / (s * s)
+        if s <= a:
+            return raw, J
+        t = np.tanh((s - a) / (r - a))
+        psi, dpsi = a + (r - a) * t, 1.0 - t * t
+        g = psi / s
+        dg = (dpsi * s - psi) / (s * s)
         S = g * np.eye(raw.size) + (dg / s) * np.outer(raw, raw)
         return g * raw, S @ J
 

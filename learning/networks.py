@@ -135,12 +135,25 @@ class DynamicsNet(nn.Module):
         return _arch(self)
 
 
+def soft_knee_saturation(z: torch.Tensor, radius: float, knee: float = 0.0) -> torch.Tensor:
+    """Radial saturation of z (..., m): ``ψ(‖z‖) z/‖z‖`` with ψ(s) = s for s ≤ a and
+    ψ(s) = a + (r − a)·tanh((s − a)/(r − a)) above, a = knee·r: direction kept,
+    ‖output‖ < r, identity inside the knee, C¹ at it. knee = 0 is r·tanh(s/r)."""
+    r = float(radius)
+    a = float(knee) * r
+    norm = torch.sqrt((z * z).sum(-1, keepdim=True) + 1e-12)
+    bent = a + (r - a) * torch.tanh((norm - a) / (r - a))
+    return z * torch.where(norm > a, bent / norm, torch.ones_like(norm))
+
+
 class PolicyNet(nn.Module):
     """π_θ(x) = sat(μ_u + σ_u ⊙ MLP(features(x))), (N, m) in input units.
 
     ``saturation`` r (optional) bounds the output smoothly, ``‖π_θ‖ < r``: the expert
     ignores U, and tracking a policy far outside U makes u̇ so large that the
-    zero-order-hold step leaves U between samples (see learning.training).
+    zero-order-hold step leaves U between samples (see learning.training). With the
+    knee a = ``saturation_knee``·r the output is untouched up to ‖z‖ = a and bends
+    smoothly (C¹) toward r above it (``soft_knee_saturation``); a = 0 is r·tanh(‖z‖/r).
     """
 
     kind = "policy"
@@ -155,13 +168,17 @@ class PolicyNet(nn.Module):
         activation: str = "relu",
         angle_indices: tuple[int, ...] = (),
         saturation: float | None = None,
+        saturation_knee: float = 0.0,
     ):
         super().__init__()
         self.state_dim, self.input_dim = int(state_dim), int(input_dim)
         self.hidden, self.activation = tuple(int(h) for h in hidden), activation
         if saturation is not None and not (float(saturation) > 0):
             raise ProblemError(f"saturation must be None or a positive radius, got {saturation}")
+        if not (0.0 <= float(saturation_knee) < 1.0):
+            raise ProblemError(f"saturation_knee must lie in [0, 1), got {saturation_knee}")
         self.saturation = None if saturation is None else float(saturation)
+        self.saturation_knee = float(saturation_knee)
         self.features = _Features(self.state_dim, 0, tuple(angle_indices))
         self.mlp = MLP(self.features.dim, self.input_dim, self.hidden, activation)
         self.register_buffer("out_mean", torch.zeros(self.input_dim))
@@ -176,10 +193,7 @@ class PolicyNet(nn.Module):
         z = self.raw(x)
         if self.saturation is None:
             return z
-        # smooth radial saturation r·tanh(‖z‖/r)·z/‖z‖: direction kept, ‖π‖ < r
-        r = self.saturation
-        norm = torch.sqrt((z * z).sum(-1, keepdim=True) + 1e-12)
-        return z * (r * torch.tanh(norm / r) / norm)
+        return soft_knee_saturation(z, self.saturation, self.saturation_knee)
 
     def fit_normalization(self, x: torch.Tensor, u: torch.Tensor) -> None:
         """Standardize with expert states x (N,n) and inputs u (N,m)."""
@@ -238,7 +252,11 @@ NETWORKS: dict[str, type[nn.Module]] = {
 
 
 def _arch(module: Any) -> dict[str, Any]:
-    extra = {"saturation": module.saturation} if module.kind == "policy" else {}
+    extra = (
+        {"saturation": module.saturation, "saturation_knee": module.saturation_knee}
+        if module.kind == "policy"
+        else {}
+    )
     return {
         **extra,
         "kind": module.kind,
@@ -254,7 +272,14 @@ def build_network(arch: dict[str, Any]) -> nn.Module:
     """A fresh network from its ``architecture()`` dict."""
     try:
         cls = NETWORKS[arch["kind"]]
-        extra = {"saturation": arch.get("saturation")} if arch["kind"] == "policy" else {}
+        extra = (
+            {
+                "saturation": arch.get("saturation"),
+                "saturation_knee": float(arch.get("saturation_knee", 0.0)),
+            }
+            if arch["kind"] == "policy"
+            else {}
+        )
         return cls(  # type: ignore[call-arg]
             int(arch["state_dim"]),
             int(arch["input_dim"]),

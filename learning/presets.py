@@ -145,9 +145,20 @@ class TrainSettings:
     [choice] The expert ignores U (up to ‖u‖ ≈ 2.5 on the vehicle); tracking it with
     K·Δt = 1 makes u̇ so large that the zero-order-hold step overshoots the input set
     even with the analytic oracle (measured: 498 violation steps in 20 starts)."""
+    policy_saturation_knee: float = 0.0
+    """π_θ's output is left untouched up to this fraction of the saturation radius
+    (``learning.networks.soft_knee_saturation``; 0: r·tanh(‖u‖/r), which also shrinks
+    inputs well inside U). Measured on the vehicle (``paper-input`` expert, free space,
+    100 starts): the expert saturated with knee 0 reaches the goal from 78/100 starts,
+    with knee 0.8 from 89/100 (the expert itself 93/100); the retrained pipeline with
+    0.8 lifted the learned filter from 42 to 50/100 there, but on the ``paper`` preset
+    its retrained h_θ scored 99.18% and let the car 2.6 mm into an obstacle, so the
+    default stays 0 (README, "Where our measurements disagree")."""
     barrier_epochs: int = 400
     barrier_batch: int = 512
     barrier_lr: float = 2e-3
+    barrier_patience: int | None = None
+    """Early-stopping patience of h_θ alone (None: ``patience``)."""
     barrier_activation: str = "relu"
     """``"relu"`` (the paper) or ``"softplus"`` (smooth ∂h/∂u); see DESIGN §3."""
     barrier_eps: float = 0.01
@@ -186,12 +197,18 @@ class TrainSettings:
             "rollout_batch",
         ):
             _positive(name, getattr(self, name), integer=True)
+        if self.barrier_patience is not None:
+            _positive("barrier_patience", self.barrier_patience, integer=True)
         for name in ("dynamics_lr", "policy_lr", "barrier_lr", "barrier_v_max"):
             _positive(name, getattr(self, name))
         _fraction("validation_fraction", self.validation_fraction)
         _fraction("lr_decay", self.lr_decay)
         if self.policy_saturation is not None:
             _positive("policy_saturation", self.policy_saturation)
+        if not (0.0 <= self.policy_saturation_knee < 1.0):
+            raise ProblemError(
+                f"policy_saturation_knee must lie in [0, 1), got {self.policy_saturation_knee}"
+            )
         if self.rollout_steps < 0 or self.rollout_weight < 0 or self.barrier_eps < 0:
             raise ProblemError("rollout_steps, rollout_weight and barrier_eps must be >= 0")
         if self.barrier_activation not in ("relu", "softplus", "tanh"):

@@ -131,13 +131,16 @@ def _fit(
     """Adam with cosine decay and early stopping; keeps the best validation state.
 
     ``name`` is the network's (``dynamics``, ``policy``, ``barrier``): its batch size,
-    epochs and learning rate are ``settings.<name>_batch``, ``_epochs``, ``_lr``.
+    epochs and learning rate are ``settings.<name>_batch``, ``_epochs``, ``_lr``; the
+    early-stopping patience ``settings.<name>_patience`` where set, else ``patience``.
     """
     from tqdm.auto import tqdm
 
     batch = int(getattr(settings, f"{name}_batch"))
     epochs = int(getattr(settings, f"{name}_epochs"))
     lr = float(getattr(settings, f"{name}_lr"))
+    own = getattr(settings, f"{name}_patience", None)
+    patience = int(settings.patience if own is None else own)
 
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=lr)
@@ -181,7 +184,7 @@ def _fit(
         else:
             since_best += 1
         bar.set_postfix(train=f"{row['train_loss']:.3g}", val=f"{val:.3g}")
-        if since_best >= settings.patience:
+        if since_best >= patience:
             log.stopped_early = True
             break
     bar.close()
@@ -296,7 +299,8 @@ def train_policy(
     """Fit π_θ to D_c (``states`` (N, n), ``inputs`` (N, m), ``trajectory`` (N,)).
 
     The regression is on the raw output; with ``settings.policy_saturation`` and
-    ``input_radius`` r_U, the module's output is saturated to ``policy_saturation·r_U``.
+    ``input_radius`` r_U, the module's output is saturated to ``policy_saturation·r_U``
+    (untouched below ``policy_saturation_knee`` of that radius).
     """
     device = select_device(device)
     states, inputs = np.asarray(data["states"]), np.asarray(data["inputs"])
@@ -319,9 +323,13 @@ def train_policy(
         if settings.policy_saturation is None or input_radius is None
         else settings.policy_saturation * input_radius
     )
-    model = PolicyNet(states.shape[1], inputs.shape[1], angle_indices=angles, saturation=sat).to(
-        device
-    )
+    model = PolicyNet(
+        states.shape[1],
+        inputs.shape[1],
+        angle_indices=angles,
+        saturation=sat,
+        saturation_knee=settings.policy_saturation_knee,
+    ).to(device)
     model.fit_normalization(x, u)
     sigma: torch.Tensor = model.out_std
 

@@ -13,14 +13,15 @@ from learning.networks import PolicyNet  # noqa: E402
 from safefilter.systems.vehicle import Vehicle, VehicleGoToGoal  # noqa: E402
 
 
-def test_saturate_is_the_policy_networks_saturation() -> None:
+@pytest.mark.parametrize("knee", [0.0, 0.8])
+def test_saturate_is_the_policy_networks_saturation(knee: float) -> None:
     torch.manual_seed(0)
-    net = PolicyNet(3, 2, saturation=0.45)
+    net = PolicyNet(3, 2, saturation=0.45, saturation_knee=knee)
     with torch.no_grad():
         net.out_std.fill_(3.0)  # raw outputs well beyond the radius
         x = torch.randn(50, 3)
         raw, out = net.raw(x).double().numpy(), net(x).double().numpy()
-    got = np.stack([saturate(row, 0.45) for row in raw])
+    got = np.stack([saturate(row, 0.45, knee) for row in raw])
     np.testing.assert_allclose(got, out, rtol=1e-5, atol=1e-7)
     assert np.linalg.norm(raw, axis=1).max() > 0.45 > np.linalg.norm(got, axis=1).max()
     np.testing.assert_array_equal(saturate(np.zeros(2), 0.45), np.zeros(2))

@@ -80,3 +80,89 @@ def test_numpy_structured_barrier_matches_torch_soft_min_and_rows() -> None:
         assert np.isclose(sf.soft_min(rows, 15.0).h[0], a.h[0])
         np.testing.assert_allclose(multi.values(x, u), rows.h, atol=1e-12)
         np.testing.assert_allclose(fast.values(x, u), a.h, atol=1e-12)
+
+
+def test_soft_knee_saturation_identity_inside_bounded_and_c1_at_the_knee() -> None:
+    """ψ(s) = s up to a = knee·r, ‖output‖ < r, slope 1 on both sides of the knee, and
+    knee 0 is r·tanh(s/r) (analytic); the direction is always kept."""
+    from learning.networks import soft_knee_saturation
+
+    r, knee = 0.45, 0.8
+    a = knee * r
+    rng = np.random.default_rng(3)
+    z = torch.tensor(rng.standard_normal((200, 2)) * 0.6, dtype=torch.float64)
+    out = soft_knee_saturation(z, r, knee)
+    s_in, s_out = z.norm(dim=1), out.norm(dim=1)
+    inside = s_in <= a
+    assert inside.any() and (~inside).any()
+    assert torch.allclose(out[inside], z[inside])
+    assert bool((s_out < r).all()) and bool((s_out[~inside] > a).all())
+    assert torch.allclose(out / s_out[:, None], z / s_in[:, None])
+    e = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+
+    def psi(v: float) -> float:
+        return float(soft_knee_saturation(v * e, r, knee).norm())
+
+    h = 1e-6
+    assert abs((psi(a + h) - psi(a)) / h - 1.0) < 1e-4  # C¹: slope 1 just above the knee
+    s0 = torch.linspace(0.01, 2.0, 50, dtype=torch.float64)[:, None] * e
+    assert torch.allclose(
+        soft_knee_saturation(s0, r, 0.0).norm(dim=1), r * torch.tanh(s0.norm(dim=1) / r)
+    )
+
+
+def test_numpy_policy_matches_torch_with_the_soft_knee() -> None:
+    """Values and ∂π/∂x of the numpy policy agree with autograd inside and beyond the
+    knee; a checkpoint architecture without the knee (older runs) means knee 0."""
+    from learning.networks import build_network
+
+    torch.manual_seed(0)  # the layers' initial weights come from the global generator
+    pol = _randomize(PolicyNet(3, 2, angle_indices=(2,), saturation=0.45, saturation_knee=0.8), 4)
+    with torch.no_grad():  # raw outputs of both sizes: inside the knee and beyond
+        pol.out_mean.zero_()
+        pol.out_std.fill_(2.0)
+    tp, npol = TorchPolicy(pol, torch.float64), NumpyPolicy(pol)
+    rng = np.random.default_rng(1)
+    norms = []
+    for _ in range(40):
+        x = rng.standard_normal(3)
+        with torch.no_grad():
+            norms.append(float(pol.raw(torch.tensor(x[None])).norm()))
+        assert np.allclose(npol(x), tp(x), atol=1e-10)
+        assert np.allclose(npol.jacobian(x), tp.jacobian(x), atol=1e-8)
+    assert min(norms) < 0.36 < max(norms)  # both branches were exercised
+    arch = pol.architecture()
+    assert arch["saturation_knee"] == 0.8
+    del arch["saturation_knee"]
+    assert build_network(arch).saturation_knee == 0.0  # type: ignore[union-attr]
+
+
+def test_early_stopping_uses_the_networks_own_patience() -> None:
+    """A validation loss that never improves after epoch 0 stops after ``patience``
+    more epochs; ``barrier_patience`` overrides it for h_θ only, and the best (epoch-0)
+    weights are restored."""
+    from learning.presets import TrainSettings
+    from learning.training import _fit
+
+    def run(name: str, **kw: int) -> tuple[int, bool]:
+        torch.manual_seed(0)
+        model = torch.nn.Linear(2, 1)
+        vals = iter(range(100))  # 0, 1, 2, ...: best at epoch 0
+        first: dict[str, torch.Tensor] = {}
+
+        def val_loss() -> tuple[float, dict[str, float]]:
+            if not first:  # the weights the best epoch (0) was scored on
+                first.update({k: v.clone() for k, v in model.state_dict().items()})
+            return float(next(vals)), {}
+
+        def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+            return model(torch.ones(len(idx), 2)).pow(2).mean(), {}
+
+        settings = TrainSettings(barrier_epochs=50, policy_epochs=50, **kw)
+        log = _fit(model, name, 8, settings, batch_loss, val_loss, False, torch.device("cpu"))
+        restored = all(torch.equal(first[k], v) for k, v in model.state_dict().items())
+        return len(log.rows), restored
+
+    assert run("barrier", patience=3) == (4, True)
+    assert run("barrier", patience=3, barrier_patience=7) == (8, True)
+    assert run("policy", patience=3, barrier_patience=7) == (4, True)
