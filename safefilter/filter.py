@@ -75,6 +75,25 @@ class FilterResult:
         return self.solution.fallback
 
 
+def _passes(values: Any, x: np.ndarray, u: np.ndarray, threshold: float) -> bool:
+    """Every barrier value at (x, u) is finite and ≥ ``threshold``."""
+    h = np.asarray(values(x, u), dtype=float)
+    return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= threshold
+
+
+def _last_passing(ok: Any, good: np.ndarray, bad: np.ndarray, bisections: int) -> np.ndarray:
+    """The point of the segment ``good → bad`` nearest ``bad`` that passes ``ok``, to
+    within 2⁻ᵇⁱˢᵉᶜᵗⁱᵒⁿˢ of its length (bisection; ``good`` passes, ``bad`` does not)."""
+    step, lo, hi = bad - good, 0.0, 1.0
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        if ok(good + mid * step):
+            lo = mid
+        else:
+            hi = mid
+    return good + lo * step
+
+
 class ICBFFilter:
     """Safety filter for ``ẋ = F(x,u)``, ``u̇ = φ(x,u) + v`` with an ICBF h(x,u).
 
@@ -241,6 +260,8 @@ class ICBFFilter:
         phi = np.asarray(self.law(x, u, f))
         if phi.shape != (m,):
             raise ProblemError(f"law must return shape ({m},), got {phi.shape}")
+        if self._backup is not None and self._backup.shape != (m,):
+            raise ProblemError(f"backup_input must have shape ({m},), got {self._backup.shape}")
         v_lb, v_ub, u_lb, u_ub = self._bounds_in
         self._v_lb = as_bound_array("v_lb", v_lb, m, -np.inf)
         self._v_ub = as_bound_array("v_ub", v_ub, m, np.inf)
@@ -360,60 +381,40 @@ class ICBFFilter:
         """Shorten ``u → u + s(u_next − u)`` (bisection on s ∈ [0, 1]) so that
         ``min_i h_i(x, ·) ≥ min(0, min_i h_i(x, u))``: the step may not carry the input
         out of the barrier's safe set at the current state (or deeper, if already out)."""
-        threshold = min(0.0, float(np.min(h_now)))
-
-        values = self._barrier_values
+        values, threshold = self._barrier_values, min(0.0, float(np.min(h_now)))
 
         def ok(candidate: np.ndarray) -> bool:
-            h = np.asarray(values(x, candidate), dtype=float)
-            return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= threshold
+            return _passes(values, x, candidate, threshold)
 
         if ok(u_next):
             return u_next, False
-        step, lo, hi = u_next - u, 0.0, 1.0
-        for _ in range(self.GUARD_BISECTIONS):
-            mid = 0.5 * (lo + hi)
-            if ok(u + mid * step):
-                lo = mid
-            else:
-                hi = mid
-        return u + lo * step, True
+        return _last_passing(ok, u, u_next, self.GUARD_BISECTIONS), True
 
     def _lookahead_guard(
         self, x: np.ndarray, u_next: np.ndarray, h_now: np.ndarray
     ) -> tuple[np.ndarray, bool]:
-        """Move ``u_next`` toward u_b (bisection on s ∈ [0, 1]) until the predicted
-        state is safe, ``min_i h_i(x⁺, u) ≥ 0`` (see the class doc)."""
+        """Move ``u_next`` toward u_b (bisection) until the predicted state is safe,
+        ``min_i h_i(x⁺, u) ≥ 0`` (see the class doc)."""
         values, dyn, dt = self._barrier_values, self.dynamics, self.dt
-        # with the barrier guard, the candidate must also pass its test at x
-        now = min(0.0, float(np.min(h_now))) if self.barrier_guard else -math.inf
+
+        def predicted_safe(candidate: np.ndarray) -> bool:
+            x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
+            return _passes(values, x_next, candidate, 0.0)
+
+        # u_next has passed the barrier guard's test at x already: only x⁺ is new
+        if predicted_safe(u_next):
+            return u_next, False
+        # candidates off the step must also pass the barrier guard's test at x
+        now = min(0.0, float(np.min(h_now))) if self.barrier_guard else None
 
         def ok(candidate: np.ndarray) -> bool:
-            x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
-            h_next = np.asarray(values(x_next, candidate), dtype=float)
-            if not (np.all(np.isfinite(h_next)) and float(np.min(h_next)) >= 0.0):
-                return False
-            if now == -math.inf:
-                return True
-            h = np.asarray(values(x, candidate), dtype=float)
-            return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= now
+            return predicted_safe(candidate) and (now is None or _passes(values, x, candidate, now))
 
-        if ok(u_next):
-            return u_next, False
         backup = self._backup
-        assert backup is not None  # checked in __init__
-        if self._m is not None and backup.shape != (self._m,):
-            raise ProblemError(f"backup_input must have shape ({self._m},), got {backup.shape}")
+        assert backup is not None  # checked in __init__, its shape in _bind
         if not ok(backup):
             return backup.copy(), True
-        toward, lo, hi = backup - u_next, 0.0, 1.0
-        for _ in range(self.LOOKAHEAD_BISECTIONS):
-            mid = 0.5 * (lo + hi)
-            if ok(u_next + mid * toward):
-                hi = mid
-            else:
-                lo = mid
-        return u_next + hi * toward, True
+        return _last_passing(ok, backup, u_next, self.LOOKAHEAD_BISECTIONS), True
 
     GUARD_BISECTIONS = 12
     """Bisection steps of the barrier guard (the step is kept to within 2⁻¹² of the largest

@@ -434,3 +434,14 @@ def test_lookahead_guard_takes_the_backup_when_nothing_passes_and_needs_one() ->
         sf.ICBFFilter(
             lambda x, u: u, _WallBarrier(), lambda x, u, f=None: u, dt=0.1, lookahead_guard=True
         )
+    wrong = sf.ICBFFilter(
+        lambda x, u: np.asarray(u, dtype=float),
+        _WallBarrier(),
+        lambda x, u, f=None: np.zeros(2),
+        dt=0.1,
+        mode="closed_form",
+        lookahead_guard=True,
+        backup_input=np.zeros(3),
+    )
+    with pytest.raises(ProblemError, match=r"backup_input must have shape \(2,\)"):
+        wrong.step(np.zeros(2), np.zeros(2))
