@@ -30,6 +30,7 @@ __all__ = [
     "check_modules",
     "filter_from_modules",
     "filter_from_run",
+    "guard_options",
     "numpy_adapters",
     "run_barrier",
 ]
@@ -167,6 +168,21 @@ def run_barrier(run: LearnedRun, barrier: str = "network") -> Any:
     raise ProblemError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
 
 
+def guard_options(system: Any, barrier: str = "network") -> dict[str, Any]:
+    """The ``ICBFFilter`` guards every learned filter runs with: U is known, so the
+    discrete step is kept in U (``input_set``) and inside {h(x, ·) ≥ 0}
+    (``barrier_guard``); the neural h_θ's wall is thinner than one step, so its
+    filter also checks the predicted state (``lookahead_guard``, backup the centre
+    of U). ``barrier`` is one of ``BARRIERS``."""
+    if barrier not in BARRIERS:
+        raise ProblemError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
+    return {
+        "input_set": system.input_set,
+        "barrier_guard": True,
+        "lookahead_guard": barrier == "network",
+    }
+
+
 def filter_from_run(
     run: LearnedRun, mode: str = "closed_form", barrier: str = "network", **filter_options: Any
 ) -> ICBFFilter:
@@ -182,10 +198,7 @@ def filter_from_run(
         "dt": run.dt,
         "gamma": gamma,
         "gain": run.gain,
-        "input_set": run.system.input_set,  # U is known: guard the discrete step
-        "barrier_guard": True,  # and keep each input step inside {h(x, ·) ≥ 0}
-        # the neural h_θ's wall is thinner than one step: check the predicted state too
-        "lookahead_guard": barrier == "network",
+        **guard_options(run.system, barrier),
         **filter_options,
     }
     return filter_from_modules(

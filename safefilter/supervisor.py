@@ -284,7 +284,7 @@ class DeadlockSupervisor:
         self._last_position = p
         # the filter is holding the state back: its correction, or a guard that shortened
         # the step (the look-ahead guard stops the car with v = 0)
-        correcting = float(np.abs(res.v).max()) > self.v_tol or bool(getattr(res, "guarded", False))
+        correcting = float(np.abs(res.v).max()) > self.v_tol or res.guarded
         goal = np.asarray(self.policy.base_goal, dtype=float)
         near_goal = float(np.linalg.norm(p[: goal.size] - goal)) < self.near_goal
         blocked = correcting or (near_goal and self.escape_near_goal)

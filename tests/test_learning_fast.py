@@ -166,3 +166,16 @@ def test_early_stopping_uses_the_networks_own_patience() -> None:
     assert run("barrier", patience=3) == (4, True)
     assert run("barrier", patience=3, barrier_patience=7) == (8, True)
     assert run("policy", patience=3, barrier_patience=7) == (4, True)
+
+
+def test_guard_options_pick_the_lookahead_for_the_neural_barrier_only() -> None:
+    from learning.learned_filter import guard_options
+    from solvers.exceptions import ProblemError
+
+    veh = sf.Vehicle()
+    neural, structured = guard_options(veh, "network"), guard_options(veh, "structured")
+    assert neural["lookahead_guard"] and not structured["lookahead_guard"]
+    assert neural["barrier_guard"] and structured["barrier_guard"]
+    assert neural["input_set"].radius == veh.input_radius
+    with pytest.raises(ProblemError, match="barrier must be one of"):
+        guard_options(veh, "neural")

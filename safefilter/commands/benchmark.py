@@ -138,12 +138,18 @@ def build(
     if base in FILTER_VARIANTS:
         if run_dir is None:
             raise SystemExit(f"method {method!r} needs --run RUN_DIR (a trained run folder)")
-        from learning.learned_filter import STRUCTURED_GAMMA, numpy_adapters, run_barrier
+        from learning.learned_filter import (
+            STRUCTURED_GAMMA,
+            guard_options,
+            numpy_adapters,
+            run_barrier,
+        )
 
         run = _load(run_dir)
         system = run.system
         structured = base.startswith("learned-struct")
-        barrier_module = run_barrier(run, "structured" if structured else "network")
+        kind = "structured" if structured else "network"
+        barrier_module = run_barrier(run, kind)
         multi = base == "learned-struct-qp"  # the QP keeps the rows apart, like the oracle
         dyn, pol, barrier = numpy_adapters(
             run.dynamics,
@@ -166,9 +172,7 @@ def build(
             dyn,
             barrier,
             TrackingLaw(pol, dyn, run.gain),
-            input_set=system.input_set,
-            barrier_guard=True,
-            lookahead_guard=not structured,  # as learning.learned_filter.filter_from_run
+            **guard_options(system, kind),
             **opts,
         )
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
