@@ -99,9 +99,9 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
     count = ev.n_starts if starts is None else int(starts)
     x0s = run.system.sample_initial_states(count, rng_for(int(run.config["seed"]), "eval"))
     # π_θ's own saturation (its checkpoint), so older runs are scored as they were trained
-    sat: Any = run.policy.saturation
-    radius = math.inf if sat is None else float(sat)
-    knee = float(getattr(run.policy, "saturation_knee", 0.0))
+    pi_net: Any = run.policy
+    radius = math.inf if pi_net.saturation is None else float(pi_net.saturation)
+    knee = float(pi_net.saturation_knee)
     expert = NMPC(
         run.system,
         dt=data.dt,

@@ -162,7 +162,7 @@ class NumpyPolicy:
         self.out_mean = module.out_mean.detach().double().numpy().copy()
         self.out_std = module.out_std.detach().double().numpy().copy()
         self.saturation = None if module.saturation is None else float(module.saturation)
-        self.knee = float(getattr(module, "saturation_knee", 0.0))
+        self.knee = float(module.saturation_knee)
         self._key: bytes | None = None
         self._last: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
 

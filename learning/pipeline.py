@@ -26,6 +26,7 @@ from safefilter.filter import ICBFFilter
 from safefilter.oracle import oracle_filter
 from safefilter.simulation import simulate, trajectory_metrics
 from safefilter.torch_models import TorchPolicy
+from solvers.exceptions import ProblemError
 
 from .checkpoints import LearnedRun, load_run, read_run_config, write_run_config
 from .data import (
@@ -67,16 +68,12 @@ def _init_run(run_dir: Path, system_name: str, preset: Preset, seed: int) -> Any
             or config.get("preset") != preset.name
             or int(config["seed"]) != int(seed)
         ):
-            from solvers.exceptions import ProblemError
-
             raise ProblemError(
                 f"{path} belongs to system={config['system']['name']!r}, "
                 f"preset={config.get('preset')!r}, seed={config['seed']}; use another --out"
             )
         changed = _changed_settings(Preset.from_dict(config["preset_settings"]), preset)
         if changed:
-            from solvers.exceptions import ProblemError
-
             raise ProblemError(
                 f"{path} was made with other {preset.name!r} preset settings ({', '.join(changed)}:"
                 " the preset changed since); use another --out"
