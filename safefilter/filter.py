@@ -154,7 +154,8 @@ class ICBFFilter:
         steers back, or stops at u_b; a relaxed test, as the barrier guard's, let the
         learned vehicle creep 6 mm into an obstacle (measured). For the vehicle u_b = 0
         stops the car (x⁺ = x). Costs one F and one barrier value per step (the Euler
-        prediction: on the learned vehicle the same outcomes as RK4 at half the cost).
+        prediction: on the learned vehicle's 100 evaluation starts it gave the same outcomes
+        as RK4, with a quarter of the F evaluations).
     backup_input : (m,) array or None
         u_b for ``lookahead_guard``; None is the centre of ``input_set``.
     """
@@ -422,7 +423,7 @@ class ICBFFilter:
 
     LOOKAHEAD_BISECTIONS = 6
     """Bisection steps of the look-ahead guard (the back-off toward u_b to within 1/64;
-    measured on the learned vehicle: the same outcomes as 12, at half the step time)."""
+    on the learned vehicle's 100 evaluation starts the same outcomes as 12)."""
 
     def _closed_form(self, p: np.ndarray, q: float) -> ICBFSolution:
         t0 = time.perf_counter()
