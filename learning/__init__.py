@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from .checkpoints import LearnedRun, load_network, load_run, save_network
 from .data import generate_data, load_dataset, make_system
-from .learned_filter import filter_from_modules, filter_from_run
+from .learned_filter import filter_from_modules, filter_from_run, supervised_filter_from_run
 from .losses import barrier_loss, one_step_loss, rk4_torch
 from .networks import BarrierNet, DynamicsNet, PolicyNet
 from .phi import LearnedPhi, policy_derivative
@@ -32,6 +32,7 @@ __all__ = [
     "barrier_loss",
     "filter_from_modules",
     "filter_from_run",
+    "supervised_filter_from_run",
     "generate_data",
     "get_preset",
     "load_dataset",

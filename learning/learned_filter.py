@@ -19,6 +19,8 @@ import torch
 
 from safefilter.filter import ICBFFilter
 from safefilter.integral_law import TrackingLaw
+from safefilter.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.systems.base import position_index
 from safefilter.torch_models import TorchBarrier, TorchDynamics, TorchPolicy
 from solvers.exceptions import ProblemError
 
@@ -33,6 +35,7 @@ __all__ = [
     "guard_options",
     "numpy_adapters",
     "run_barrier",
+    "supervised_filter_from_run",
 ]
 
 
@@ -210,3 +213,23 @@ def filter_from_run(
         input_dim=run.system.input_dim,
         **options,
     )
+
+
+def supervised_filter_from_run(
+    run: LearnedRun,
+    mode: str = "closed_form",
+    barrier: str = "network",
+    supervisor_options: dict[str, Any] | None = None,
+    **filter_options: Any,
+) -> DeadlockSupervisor:
+    """``filter_from_run`` under the deadlock supervisor: a controller ``(x, u) ->
+    (u_next, info)`` whose escapes move π_θ's goal by shifting its position input
+    (``GoalSwitchingPolicy``) and whose escape rollouts run on F_θ (the filter's own
+    model). ``supervisor_options`` go to ``DeadlockSupervisor``; call ``reset()``
+    between trajectories."""
+    filt = filter_from_run(run, mode=mode, barrier=barrier, **filter_options)
+    policy = GoalSwitchingPolicy(
+        filt.law.policy, goal=run.system.goal, position_index=position_index(run.system)
+    )
+    filt.law = TrackingLaw(policy, filt.dynamics, run.gain)
+    return DeadlockSupervisor(run.system, filt, policy, dt=run.dt, **(supervisor_options or {}))

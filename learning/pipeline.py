@@ -25,6 +25,8 @@ import torch
 from safefilter.filter import ICBFFilter
 from safefilter.oracle import oracle_filter
 from safefilter.simulation import simulate, trajectory_metrics
+from safefilter.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.systems.base import position_index
 from safefilter.torch_models import TorchPolicy
 from solvers.exceptions import ProblemError
 
@@ -42,7 +44,7 @@ from .data import (
     system_spec,
 )
 from .figures import figure_barrier, figure_closed_loop, figure_rollouts, model_rollouts
-from .learned_filter import filter_from_run
+from .learned_filter import filter_from_run, supervised_filter_from_run
 from .presets import Preset, get_preset
 from .training import sign_accuracy, train_all
 
@@ -169,6 +171,16 @@ def _oracle(system: Any, policy: Any, preset: Preset) -> ICBFFilter:
     )
 
 
+def _supervised_oracle(system: Any, nominal: Any, preset: Preset) -> DeadlockSupervisor:
+    """The oracle filter around ``nominal`` under the deadlock supervisor."""
+    policy = (
+        GoalSwitchingPolicy(nominal)
+        if hasattr(nominal, "goal")
+        else GoalSwitchingPolicy(nominal, goal=system.goal, position_index=position_index(system))
+    )
+    return DeadlockSupervisor(system, _oracle(system, policy, preset), policy, dt=preset.data.dt)
+
+
 def _structured_applies(system: Any) -> bool:
     """The structured barrier needs ∂ṗ/∂u ≠ 0 (relative degree 1): the vehicle."""
     return system.name == "vehicle"
@@ -196,7 +208,13 @@ def evaluate_controllers(
         nominal = nominal_policy(system)
         makers["oracle (true F, analytic h, nominal)"] = lambda: _oracle(system, nominal, preset)
     except Exception:  # a system without a hand-written nominal law
-        pass
+        nominal = None
+    # the deadlock supervisor (safefilter.supervisor) over the learned filter and the oracle
+    makers["learned (closed_form) + supervisor"] = lambda: supervised_filter_from_run(run)
+    if nominal is not None:
+        makers["oracle (true F, analytic h, nominal) + supervisor"] = lambda: _supervised_oracle(
+            system, nominal, preset
+        )
     results: dict[str, Any] = {}
     trajectories: dict[str, list[Any]] = {}
     for name, make in makers.items():
@@ -315,13 +333,13 @@ def format_table(metrics: dict[str, Any]) -> str:
     """A plain-text table of the closed-loop and model metrics."""
     lines = []
     head = (
-        f"{'method':<40} {'success':>8} {'coll.':>6} {'‖u‖>r':>6} {'min clear':>10} "
+        f"{'method':<50} {'success':>8} {'coll.':>6} {'‖u‖>r':>6} {'min clear':>10} "
         f"{'ctrl s/traj':>11} {'ms/step':>8} {'cost':>8}"
     )
     lines += [head, "-" * len(head)]
     for name, r in metrics["closed_loop"].items():
         lines.append(
-            f"{name:<40} {r['success']:>4}/{r['starts']:<3} {r['collision_steps']:>6} "
+            f"{name:<50} {r['success']:>4}/{r['starts']:<3} {r['collision_steps']:>6} "
             f"{r['input_violation_steps']:>6} {r['min_clearance']:>10.4f} "
             f"{r['controller_time_per_trajectory_s']:>11.4f} "
             f"{r['controller_time_per_step_ms']:>8.3f} {r['mean_cost_successful']:>8.3f}"

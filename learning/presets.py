@@ -154,11 +154,22 @@ class TrainSettings:
     0.8 lifted the learned filter from 42 to 50/100 there, but on the ``paper`` preset
     its retrained h_θ scored 99.18% and let the car 2.6 mm into an obstacle, so the
     default stays 0 (README, "Where our measurements disagree")."""
+    policy_rotation_copies: int = 0
+    """D_c for π_θ: add this many copies of every expert trajectory, each rotated about
+    the goal by its own random angle (``learning.augment``). Only for systems with that
+    symmetry (``rotate_about_goal``: the vehicle, whose dynamics and expert goal cost
+    are invariant under rotations about the goal); others train on D_c as it is, and
+    the training summary says so. [choice] The expert starts cover one quadrant around
+    the goal; a subgoal of the deadlock supervisor (``GoalSwitchingPolicy`` shifts the
+    state) and every overshoot put π_θ outside it."""
     barrier_epochs: int = 400
     barrier_batch: int = 512
     barrier_lr: float = 2e-3
     barrier_patience: int | None = None
     """Early-stopping patience of h_θ alone (None: ``patience``)."""
+    barrier_select: str = "loss"
+    """Which epoch's h_θ is kept: the lowest validation ``"loss"``, or the highest
+    validation sign ``"accuracy"`` (ties by the loss)."""
     barrier_activation: str = "relu"
     """``"relu"`` (the paper) or ``"softplus"`` (smooth ∂h/∂u); see DESIGN §3."""
     barrier_eps: float = 0.01
@@ -209,8 +220,16 @@ class TrainSettings:
             raise ProblemError(
                 f"policy_saturation_knee must lie in [0, 1), got {self.policy_saturation_knee}"
             )
+        if not isinstance(self.policy_rotation_copies, int) or self.policy_rotation_copies < 0:
+            raise ProblemError(
+                f"policy_rotation_copies must be an int >= 0, got {self.policy_rotation_copies!r}"
+            )
         if self.rollout_steps < 0 or self.rollout_weight < 0 or self.barrier_eps < 0:
             raise ProblemError("rollout_steps, rollout_weight and barrier_eps must be >= 0")
+        if self.barrier_select not in ("loss", "accuracy"):
+            raise ProblemError(
+                f"barrier_select must be 'loss' or 'accuracy', got {self.barrier_select!r}"
+            )
         if self.barrier_activation not in ("relu", "softplus", "tanh"):
             raise ProblemError(
                 f"barrier_activation must be 'relu', 'softplus' or 'tanh', "
@@ -315,7 +334,7 @@ PRESETS: dict[str, Preset] = {
         data=DataSettings(
             n_random=120,
             n_expert=60,
-            n_labelled=6000,
+            n_labelled=20_000,
             n_labelled_test=3000,
             shard_size=30,
             state_margin=0.03,
@@ -328,6 +347,13 @@ PRESETS: dict[str, Preset] = {
             barrier_epochs=150,
             barrier_batch=256,
             patience=25,
+            # [choice] 20,000 labels, all 150 epochs, the most accurate epoch kept.
+            # Measured (vehicle, 20 starts): 6,000 labels and early stopping gave h_θ
+            # 97.37% and 278 collision steps for the learned filter; this 99.00% and 0
+            # (with the supervisor too).
+            barrier_patience=150,
+            barrier_select="accuracy",
+            policy_rotation_copies=3,
         ),
         evaluation=EvalSettings(n_starts=20, n_rollouts=20),
     ),
@@ -353,6 +379,14 @@ PRESETS: dict[str, Preset] = {
             policy_epochs=200,
             barrier_epochs=300,
             patience=60,
+            # [choice] h_θ trains all its epochs and keeps the epoch with the best
+            # validation sign accuracy: with the rotation-augmented π_θ the lowest
+            # validation loss came at epoch 145 (patience 60 stopped at 206, 300
+            # epochs kept the same one): 99.45% held-out accuracy, and the learned
+            # vehicle touched an obstacle once.
+            barrier_patience=300,
+            barrier_select="accuracy",
+            policy_rotation_copies=3,
         ),
         evaluation=EvalSettings(),
     ),

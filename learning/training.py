@@ -34,6 +34,7 @@ from torch import nn
 
 from solvers.exceptions import ProblemError
 
+from .augment import has_rotation_symmetry, rotated_copies
 from .checkpoints import load_network, save_network
 from .data import angle_indices, atomic_write_json, load_dataset, rng_for
 from .losses import barrier_loss, one_step_loss, rk4_torch
@@ -127,12 +128,15 @@ def _fit(
     val_loss: Any,
     progress: bool,
     device: torch.device,
+    select: Any = None,
 ) -> TrainingLog:
     """Adam with cosine decay and early stopping; keeps the best validation state.
 
     ``name`` is the network's (``dynamics``, ``policy``, ``barrier``): its batch size,
     epochs and learning rate are ``settings.<name>_batch``, ``_epochs``, ``_lr``; the
     early-stopping patience ``settings.<name>_patience`` where set, else ``patience``.
+    ``select(row) -> float`` ranks the epochs' log rows (lower is better; default the
+    validation loss): the best one's state is kept and patience counts from it.
     """
     from tqdm.auto import tqdm
 
@@ -148,6 +152,7 @@ def _fit(
     log = TrainingLog(name)
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     since_best = 0
+    best_score = math.inf
     start = time.perf_counter()
     bar = tqdm(range(epochs), desc=f"train {name}", unit="epoch", disable=not progress, leave=False)
     for epoch in bar:
@@ -178,7 +183,9 @@ def _fit(
         row.update({k: v / max(count, 1) for k, v in extras.items()})
         row.update({f"val_{k}": v for k, v in val_parts.items()})
         log.rows.append(row)
-        if val < log.best_val:
+        score = val if select is None else float(select(row))
+        if score < best_score:
+            best_score = score
             log.best_val, log.best_epoch, since_best = val, epoch, 0
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
@@ -493,6 +500,12 @@ def train_barrier(
         loss, parts = loss_on(va)
         return float(loss.detach()), parts
 
+    select = None
+    if settings.barrier_select == "accuracy":  # fewest held-out sign errors, then loss
+
+        def select(row: dict[str, float]) -> float:
+            return (1.0 - row["val_accuracy"]) + 1e-6 * row["val_loss"]
+
     log = _fit(
         model,
         "barrier",
@@ -502,6 +515,7 @@ def train_barrier(
         val_loss,
         progress,
         device,
+        select,
     )
     return model.cpu(), log
 
@@ -547,8 +561,11 @@ def train_all(
         summary["dynamics"] = log.summary()
     policy = cached("policy")
     if policy is None:
+        expert = load_dataset(data_dir / "D_c")
+        copies = ts.policy_rotation_copies if has_rotation_symmetry(system) else 0
+        expert = rotated_copies(expert, system, copies, rng_for(seed, "train", 3))
         policy, log = train_policy(
-            load_dataset(data_dir / "D_c"),
+            expert,
             ts,
             angles,
             seed,
@@ -557,8 +574,20 @@ def train_all(
             float(system.input_set.radius),
         )
         log.write(model_dir)
-        save_network(policy, model_dir / "policy", {"training": log.summary()})
-        summary["policy"] = log.summary()
+        augmentation = {
+            "rotation_copies": copies,
+            "note": "rotated copies of D_c about the goal"
+            if copies
+            else (
+                "none"
+                if not ts.policy_rotation_copies
+                else f"none: {system.name} has no rotation symmetry (rotate_about_goal)"
+            ),
+        }
+        save_network(
+            policy, model_dir / "policy", {"training": log.summary(), "augmentation": augmentation}
+        )
+        summary["policy"] = {**log.summary(), "augmentation": augmentation}
     barrier = cached("barrier")
     dynamics.requires_grad_(False)
     policy.requires_grad_(False)

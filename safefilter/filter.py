@@ -153,7 +153,11 @@ class ICBFFilter:
         be safe even when (x, u) is not (h < 0 by the model's error): the guard then
         steers back, or stops at u_b; a relaxed test, as the barrier guard's, let the
         learned vehicle creep 6 mm into an obstacle (measured). For the vehicle u_b = 0
-        stops the car (x⁺ = x). Costs one F and one barrier value per step (the Euler
+        stops the car (x⁺ = x), also where u_b fails the test itself (the state is
+        already where the learned h < 0): a recovery rule that took any step the model
+        predicted to raise h from there let the supervised learned vehicle back 1.7 cm
+        into an obstacle (measured), so the car waits for the supervisor's next
+        escape instead. Costs one F and one barrier value per step (the Euler
         prediction: on the learned vehicle's 100 evaluation starts it gave the same outcomes
         as RK4, with a quarter of the F evaluations).
     backup_input : (m,) array or None

@@ -6,22 +6,42 @@ and ``ψ̇ ∝ v`` freezes the heading. The cure belongs above the filter. This
 supervisor watches the closed loop and, when it detects a stall, moves the
 nominal's goal to an escape subgoal for a while:
 
-- **detect**: the filter has been correcting the input (``‖v‖ > v_tol``) while
-  the position moved less than ``stall_speed·Δt`` per step, for ``patience``
-  consecutive steps;
-- **escape**: the goal direction ``g − p`` is rotated by ``angle`` about the
-  vertical axis (in the X–Y plane; altitude is kept in 3-D) to a subgoal
-  ``subgoal_distance`` away. The side (``side``): ``"ccw"`` (default) or ``"cw"``
-  always turn the same way, a roundabout rule; ``"away"`` turns away from the
-  nearest obstacle (DESIGN's prototype: 135° for 20 steps); ``"look-ahead"``
-  scores both sides by a straight-line look-ahead (clear segment to the subgoal,
-  path length to the goal) and keeps the first choice per obstacle. Measured on
-  the analytic vehicle, 100 seeded starts (``default_rng(1)``): ccw 76, cw 72,
-  away 68, look-ahead 67 (plain filter 37): a consistent side matters more than
-  a clever one;
+- **detect**: the position moved less than ``stall_speed·Δt`` per step, for
+  ``patience`` consecutive steps, while the filter was correcting the input
+  (``‖v‖ > v_tol`` or a guard held the step) — or, with ``escape_near_goal``,
+  anywhere within ``near_goal`` of the goal but outside ``goal_tolerance``
+  (default: everywhere). A stall with the filter idle is the car-like nominal's
+  Brockett stall near the goal, or a learned π_θ's spurious equilibrium away from
+  it (measured on the vehicle benchmark's 100 starts with the rollout rule: the
+  oracle 87 → 91/100, the learned filter 76 → 81/100 when idle stalls count
+  everywhere instead of within 0.3 m of the goal);
+- **escape**: the goal moves to a subgoal ``subgoal_distance`` away, the goal
+  direction ``g − p`` rotated about the vertical axis (in the X–Y plane; altitude
+  is kept in 3-D). ``side`` picks the rotation:
+
+  - ``"rollout"`` (default): every angle of ``rollout_angles`` (±45°, ±90°, ±135°,
+    180°) is tried in a closed-loop look-ahead on the filter's own model
+    (``filt.dynamics``: the true F for the oracle, F_θ for a learned filter;
+    RK4 at Δt): ``duration`` steps toward the candidate, then up to
+    ``rollout_follow`` steps toward the true goal, through the same filter. A
+    rollout that reaches the goal scores by its step count, any other by its final
+    distance to the goal; a rollout that stalls again after the escape stops there.
+    The best candidate wins. Cost: at most ``len(rollout_angles)·(duration +
+    rollout_follow)`` filter steps per escape;
+  - ``"ccw"`` or ``"cw"`` always turn the same way by ``angle``, a roundabout rule;
+    ``"away"`` turns away from the nearest obstacle (DESIGN's prototype: 135° for
+    20 steps); ``"look-ahead"`` scores both sides by a straight-line look-ahead
+    (clear segment to the subgoal, path length to the goal) and keeps the first
+    choice per obstacle.
+
+  Measured on the analytic vehicle, 100 seeded starts (``default_rng(1)``):
+  rollout 92, ccw 77, cw 72, away 69, look-ahead 67 (plain filter 37), at ~4×
+  the plain filter's controller time for the rollout, 1.0–1.2× for the others
+  (``python bench/supervisor_sides.py``). The fixed rules send the car back into
+  the same dead end after the escape; the rollout sees that and picks a subgoal
+  from which the goal is reached;
 - **resume**: after ``duration`` steps, or once the subgoal is reached, the true
-  goal is restored. Stalls near the goal (the car-like nominal's Brockett
-  stall) are escaped the same way.
+  goal is restored.
 
 The nominal policy either exposes its goal as a dataclass ``goal`` field
 (``VehicleGoToGoal``) or is steered by shifting its position input
@@ -32,6 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,10 +60,15 @@ import numpy as np
 
 from solvers.exceptions import ProblemError
 
-__all__ = ["GoalSwitchingPolicy", "DeadlockSupervisor", "SupervisorInfo", "SIDES"]
+from .integrators import rk4_step
 
-SIDES = ("ccw", "cw", "away", "look-ahead")
-"""Rules for the side of the escape rotation."""
+__all__ = ["GoalSwitchingPolicy", "DeadlockSupervisor", "SupervisorInfo", "SIDES", "ROLLOUT_ANGLES"]
+
+SIDES = ("rollout", "ccw", "cw", "away", "look-ahead")
+"""Rules for choosing the escape subgoal."""
+
+ROLLOUT_ANGLES = tuple(math.radians(a) for a in (45.0, 90.0, 135.0, 180.0, -45.0, -90.0, -135.0))
+"""Default candidate rotations of the goal direction for ``side="rollout"`` (rad)."""
 
 
 class GoalSwitchingPolicy:
@@ -154,8 +180,22 @@ class DeadlockSupervisor:
         Steps spent on the escape subgoal.
     subgoal_distance : float
         Distance of the escape subgoal from the current position (m).
-    side : {"ccw", "cw", "away", "look-ahead"}
-        How the rotation side is chosen (see the module docstring).
+    v_tol : float
+        ‖v‖ above which the filter counts as correcting.
+    escape_near_goal : bool
+        Count stalls with the filter idle too (within ``near_goal`` of the goal).
+    near_goal : float
+        Distance to the goal within which idle stalls count (m; default everywhere).
+    clearance : float
+        Obstacle clearance the ``"look-ahead"`` rule keeps on its segments (m).
+    side : {"rollout", "ccw", "cw", "away", "look-ahead"}
+        How the escape subgoal is chosen (see the module docstring).
+    rollout_angles : sequence of float
+        Candidate rotations of the goal direction for ``side="rollout"`` (rad).
+    rollout_follow : int
+        Steps toward the true goal after each candidate's escape in its rollout.
+    goal_tolerance : float
+        Distance to the goal that counts as reached in a rollout (m).
     """
 
     def __init__(
@@ -172,9 +212,12 @@ class DeadlockSupervisor:
         subgoal_distance: float = 0.4,
         v_tol: float = 1e-6,
         escape_near_goal: bool = True,
-        near_goal: float = 0.3,
+        near_goal: float = math.inf,
         clearance: float = 0.03,
-        side: str = "ccw",
+        side: str = "rollout",
+        rollout_angles: Sequence[float] = ROLLOUT_ANGLES,
+        rollout_follow: int = 30,
+        goal_tolerance: float = 0.05,
     ) -> None:
         if patience < 1 or duration < 1:
             raise ProblemError(f"patience and duration must be >= 1, got {patience}, {duration}")
@@ -196,6 +239,15 @@ class DeadlockSupervisor:
         if side not in SIDES:
             raise ProblemError(f"side must be one of {SIDES}, got {side!r}")
         self.side = side
+        self.rollout_angles = tuple(float(a) for a in rollout_angles)
+        if side == "rollout" and not self.rollout_angles:
+            raise ProblemError("rollout_angles must hold at least one angle (rad)")
+        if not all(math.isfinite(a) for a in self.rollout_angles):
+            raise ProblemError(f"rollout_angles must be finite (rad), got {self.rollout_angles}")
+        if rollout_follow < 0:
+            raise ProblemError(f"rollout_follow must be >= 0, got {rollout_follow}")
+        self.rollout_follow = int(rollout_follow)
+        self.goal_tolerance = float(goal_tolerance)
         self.reset()
 
     def reset(self) -> None:
@@ -217,6 +269,66 @@ class DeadlockSupervisor:
         if obs.dim > 2:
             pts[:, 2:] = z
         return float(obs.clearance(pts).min())
+
+    def _rotated(self, p: np.ndarray, angle: float, distance: float) -> np.ndarray:
+        """p with its planar part moved ``distance`` along the goal direction rotated by
+        ``angle`` (rad)."""
+        goal = np.asarray(self.policy.base_goal, dtype=float)[:2]
+        d = goal - p[:2]
+        norm = float(np.linalg.norm(d))
+        d = d / norm if norm > 1e-9 else np.array([1.0, 0.0])
+        c, s = math.cos(angle), math.sin(angle)
+        out = np.array(p, dtype=float, copy=True)
+        out[:2] = p[:2] + distance * np.array([d[0] * c - d[1] * s, d[0] * s + d[1] * c])
+        return out
+
+    def _rollout_score(self, x: np.ndarray, u: np.ndarray, subgoal: np.ndarray) -> float:
+        """Closed-loop look-ahead on the filter's model: ``duration`` steps toward
+        ``subgoal``, then up to ``rollout_follow`` toward the goal. Lower is better:
+        ``k/1000 − 1`` when the goal is reached at step k, else the last distance to it."""
+        goal = np.asarray(self.policy.base_goal, dtype=float)
+        model = self.filt.dynamics
+        self.policy.set_goal(subgoal[: goal.size])
+        escape, still = self.duration, 0
+        last = self.system.position(x)
+        dist = math.inf
+        for k in range(self.duration + self.rollout_follow):
+            u, _ = self.filt.step(x, u)
+            x = rk4_step(model, x, u, self.dt)
+            p = np.asarray(self.system.position(x), dtype=float)
+            dist = float(np.linalg.norm(p[: goal.size] - goal))
+            if not math.isfinite(dist):
+                return math.inf
+            if dist < self.goal_tolerance:
+                return k / 1000.0 - 1.0
+            if escape > 0:
+                escape -= 1
+                if escape == 0 or float(np.linalg.norm(p[:2] - subgoal[:2])) < 0.05:
+                    escape = 0
+                    self.policy.set_goal(None)
+            else:  # stalled again after the escape: this candidate leads back into it
+                still = (
+                    still + 1 if float(np.linalg.norm(p - last)) < self.stall_speed * self.dt else 0
+                )
+                if still >= self.patience:
+                    break
+            last = p
+        return dist
+
+    def _rollout_goal(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The candidate subgoal whose rollout scores best (``side="rollout"``)."""
+        best, choice = math.inf, self._rotated(p, self.rollout_angles[0], self.subgoal_distance)
+        try:
+            for angle in self.rollout_angles:
+                cand = self._rotated(p, angle, self.subgoal_distance)
+                score = self._rollout_score(
+                    np.array(x, dtype=float), np.array(u, dtype=float), cand
+                )
+                if score < best:
+                    best, choice = score, cand
+        finally:
+            self.policy.set_goal(None)
+        return choice
 
     def _escape_goal(self, p: np.ndarray) -> np.ndarray:
         """The escape subgoal: the goal direction rotated by ±``angle`` (``side`` picks the
@@ -286,14 +398,19 @@ class DeadlockSupervisor:
         # the step (the look-ahead guard stops the car with v = 0)
         correcting = float(np.abs(res.v).max()) > self.v_tol or res.guarded
         goal = np.asarray(self.policy.base_goal, dtype=float)
-        near_goal = float(np.linalg.norm(p[: goal.size] - goal)) < self.near_goal
-        blocked = correcting or (near_goal and self.escape_near_goal)
+        dist = float(np.linalg.norm(p[: goal.size] - goal))
+        idle_counts = self.escape_near_goal and self.goal_tolerance < dist < self.near_goal
+        blocked = correcting or idle_counts
         if self._escape_left == 0 and blocked and moved < self.stall_speed * self.dt:
             self._stalled += 1
         else:
             self._stalled = 0
         if self._stalled >= self.patience:
-            self.policy.set_goal(self._escape_goal(p)[: goal.size])
+            if self.side == "rollout":
+                subgoal = self._rollout_goal(x, u, p)
+            else:
+                subgoal = self._escape_goal(p)
+            self.policy.set_goal(subgoal[: goal.size])
             self._escape_left = self.duration
             self._stalled = 0
             self.escapes += 1

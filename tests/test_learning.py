@@ -379,7 +379,26 @@ def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
     assert run.barrier(x, u).shape == (4,) and run.phi(x, u).shape == (4, 2)
     assert run.dt == 0.1 and run.gain == 10.0 and run.system.name == "vehicle"
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics["closed_loop"]) >= {"learned (closed_form)"}
+    assert set(metrics["closed_loop"]) >= {
+        "learned (closed_form)",
+        "learned (closed_form) + supervisor",
+        "oracle (true F, analytic h, nominal) + supervisor",
+    }
+    # the supervised learned filter: π_θ steered by shifting its position input, the
+    # escape rollouts on F_θ (the filter's own model), never on the true plant
+    from learning import supervised_filter_from_run
+
+    sup = supervised_filter_from_run(run)
+    assert sup.filt.law.policy is sup.policy and sup.filt.dynamics is sup.filt.law.dynamics
+    x1 = np.array([0.6, 0.4, 2.0])
+    sub = np.array([0.3, 0.2])
+    pi_plain = sup.policy(x1)
+    sup.policy.set_goal(sub)
+    np.testing.assert_allclose(sup.policy(x1), sup.policy.base(x1 - np.r_[sub, 0.0]))
+    sup.policy.set_goal(None)
+    np.testing.assert_allclose(sup.policy(x1), pi_plain)
+    u1, info = sup(x1, np.zeros(2))
+    assert np.all(np.isfinite(u1)) and info.filter_result is not None
     assert all((out / f).exists() for f in metrics["figures"])
     assert "success" in pipeline.format_table(metrics)
     # the benchmark's like-for-like oracle: true model and barrier, this run's π_θ

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -166,6 +168,41 @@ def test_early_stopping_uses_the_networks_own_patience() -> None:
     assert run("barrier", patience=3) == (4, True)
     assert run("barrier", patience=3, barrier_patience=7) == (8, True)
     assert run("policy", patience=3, barrier_patience=7) == (4, True)
+
+
+def test_a_selection_key_keeps_the_epoch_it_ranks_best_not_the_lowest_loss() -> None:
+    """Validation loss falls every epoch while the validation accuracy peaks at epoch 2:
+    by default the last (lowest-loss) epoch is kept, with ``select`` ranking by the
+    accuracy the epoch-2 weights are restored and patience counts from epoch 2."""
+    from learning.presets import TrainSettings
+    from learning.training import _fit
+
+    def run(select: Any) -> tuple[int, int, bool]:
+        torch.manual_seed(0)
+        model = torch.nn.Linear(2, 1)
+        epoch = iter(range(100))
+        seen: dict[int, dict[str, torch.Tensor]] = {}
+
+        def val_loss() -> tuple[float, dict[str, float]]:
+            k = next(epoch)
+            seen[k] = {n: v.clone() for n, v in model.state_dict().items()}
+            return 10.0 - k, {"accuracy": 0.99 if k == 2 else 0.9}
+
+        def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+            return model(torch.ones(len(idx), 2)).pow(2).mean(), {}
+
+        settings = TrainSettings(barrier_epochs=8, patience=3)
+        log = _fit(
+            model, "barrier", 8, settings, batch_loss, val_loss, False, torch.device("cpu"), select
+        )
+        kept = seen[log.best_epoch]
+        restored = all(torch.equal(kept[n], v) for n, v in model.state_dict().items())
+        return log.best_epoch, len(log.rows), restored
+
+    assert run(None) == (7, 8, True)
+    assert run(lambda row: 1.0 - row["val_accuracy"]) == (2, 6, True)
+    with pytest.raises(Exception, match="barrier_select"):
+        TrainSettings(barrier_select="f1")
 
 
 def test_guard_options_pick_the_lookahead_for_the_neural_barrier_only() -> None:

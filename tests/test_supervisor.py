@@ -112,19 +112,45 @@ def test_a_stall_held_by_the_lookahead_guard_alone_triggers_an_escape() -> None:
 
 
 def test_supervisor_improves_success_over_plain_filter_on_seeded_starts() -> None:
-    veh, filt, _, sup = _supervised()
+    """Plain filter < fixed ccw rule < rollout rule on the same seeded starts."""
+    veh = sf.Vehicle()
     plain = sf.ICBFFilter(
         veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1, gamma=5.0
     )
     x0s = veh.sample_initial_states(20, np.random.default_rng(3))
-    ok_plain = ok_sup = 0
+    ok = {"plain": 0, "ccw": 0, "rollout": 0}
     for x0 in x0s:
-        ok_plain += sf.trajectory_metrics(veh, sf.simulate(veh, plain.step, x0)).success
-        sup.reset()
-        m = sf.trajectory_metrics(veh, sf.simulate(veh, sup, x0))
-        assert m.collisions == 0 and m.input_violations == 0
-        ok_sup += m.success
-    assert ok_sup > ok_plain
+        ok["plain"] += sf.trajectory_metrics(veh, sf.simulate(veh, plain.step, x0)).success
+    for side in ("ccw", "rollout"):
+        *_, sup = _supervised(side=side)
+        for x0 in x0s:
+            sup.reset()
+            m = sf.trajectory_metrics(veh, sf.simulate(veh, sup, x0))
+            assert m.collisions == 0 and m.input_violations == 0
+            ok[side] += m.success
+    assert ok["plain"] < ok["ccw"] < ok["rollout"], ok
+
+
+def test_rollout_escape_picks_the_best_candidate_and_leaves_the_loop_untouched() -> None:
+    """The chosen subgoal scores no worse than any candidate (each rescored from
+    scratch), and choosing it restores the goal and leaves the filter's next step as
+    it was: the rollouts run on copies of (x, u)."""
+    veh, filt, policy, sup = _supervised(side="rollout")
+    x = np.array([0.25, 0.72, -math.pi / 2])  # in front of the obstacle at (0.25, 0.55)
+    u = np.array([0.02, 0.0])
+    p = veh.position(x)
+    before = filt.step(x, u)[0]
+    x_copy, u_copy = x.copy(), u.copy()
+    chosen = sup._rollout_goal(x, u, p)
+    assert np.array_equal(x, x_copy) and np.array_equal(u, u_copy)
+    assert np.allclose(policy.goal, policy.base_goal)
+    assert np.allclose(filt.step(x, u)[0], before)
+    scores = [
+        sup._rollout_score(x.copy(), u.copy(), sup._rotated(p, a, sup.subgoal_distance))
+        for a in sup.rollout_angles
+    ]
+    assert sup._rollout_score(x.copy(), u.copy(), chosen) <= min(scores) + 1e-12
+    assert np.isclose(np.linalg.norm(chosen[:2] - p[:2]), sup.subgoal_distance)
 
 
 def test_bad_supervisor_settings_raise() -> None:
@@ -135,3 +161,7 @@ def test_bad_supervisor_settings_raise() -> None:
         DeadlockSupervisor(veh, filt, policy, dt=0.1, angle=4.0)
     with pytest.raises(ProblemError, match="side"):
         DeadlockSupervisor(veh, filt, policy, dt=0.1, side="left")
+    with pytest.raises(ProblemError, match="rollout_angles"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_angles=())
+    with pytest.raises(ProblemError, match="rollout_follow"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_follow=-1)

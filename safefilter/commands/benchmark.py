@@ -85,8 +85,13 @@ def _load(run_dir: str) -> Any:
     return load_run(run_dir)
 
 
+SUPERVISOR_SETTINGS: dict[str, Any] = {"side": "rollout"}
+"""The ``+sup`` rows' ``DeadlockSupervisor`` options (its defaults otherwise); part of
+the rows' record config, so records made under another supervisor are not reused."""
+
+
 def _supervise(system: Any, filt: ICBFFilter, policy: GoalSwitchingPolicy, dt: float) -> Any:
-    return DeadlockSupervisor(system, filt, policy, dt=dt)
+    return DeadlockSupervisor(system, filt, policy, dt=dt, **SUPERVISOR_SETTINGS)
 
 
 def _oracle_controller(
@@ -278,7 +283,9 @@ def main(argv: list[str] | None = None) -> int:
     trained = run_fingerprint(run_dir)
     for method in methods:
         uses_run = method.startswith(("learned", "oracle-pi"))
-        config = {**layout, "run": trained} if uses_run else layout
+        config = {**layout, "run": trained} if uses_run else dict(layout)
+        if method.endswith("+sup"):
+            config["supervisor"] = SUPERVISOR_SETTINGS
         records[method] = run_method(
             builder,
             method,

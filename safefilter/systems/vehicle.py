@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -55,6 +56,21 @@ class Vehicle:
     def position(self, x: np.ndarray) -> np.ndarray:
         """(X, Y), (..., 2)."""
         return x[..., :2]
+
+    def rotate_about_goal(self, x: np.ndarray, angle: Any) -> np.ndarray:
+        """x (..., 3) with the world rotated by ``angle`` (rad, scalar or (...,)) about the
+        goal: positions rotate, the heading turns by the angle (wrapped to [−π, π)).
+        The dynamics and any goal-only cost are invariant, and u = (v, δ) is unchanged."""
+        x = np.asarray(x, dtype=float)
+        a = np.asarray(angle, dtype=float)
+        c, s = np.cos(a), np.sin(a)
+        g = np.asarray(self.goal, dtype=float)
+        dx, dy = x[..., 0] - g[0], x[..., 1] - g[1]
+        out = np.array(x, copy=True)
+        out[..., 0] = g[0] + c * dx - s * dy
+        out[..., 1] = g[1] + s * dx + c * dy
+        out[..., 2] = (x[..., 2] + a + math.pi) % (2.0 * math.pi) - math.pi
+        return out
 
     def state_box(self) -> Box:
         """X = [−0.2, 1.2]² × [−π, π]: the region starts and goal live in, padded."""
