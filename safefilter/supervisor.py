@@ -13,7 +13,7 @@ nominal's goal to an escape subgoal for a while:
   (default: everywhere). A stall with the filter idle is the car-like nominal's
   Brockett stall near the goal, or a learned π_θ's spurious equilibrium away from
   it (measured on the vehicle benchmark's 100 starts with the rollout rule: the
-  oracle 87 → 91/100, the learned filter 76 → 81/100 when idle stalls count
+  oracle 87 → 91/100, the learned filter 73 → 78/100 when idle stalls count
   everywhere instead of within 0.3 m of the goal);
 - **escape**: the goal moves to a subgoal ``subgoal_distance`` away, the goal
   direction ``g − p`` rotated about the vertical axis (in the X–Y plane; altitude
