@@ -330,8 +330,17 @@ def test_tiny_barrier_training_reaches_95_percent_sign_accuracy():
         ),
         rng_for(0, "D_h_test", 0),
     )
+    # the lowest-validation-loss epoch (TrainSettings' default); the presets' accuracy
+    # selection is tested in test_learning_fast
     ts = TINY.train.__class__(
-        **{**TINY.train.__dict__, "barrier_epochs": 80, "barrier_batch": 256, "patience": 60}
+        **{
+            **TINY.train.__dict__,
+            "barrier_epochs": 80,
+            "barrier_batch": 256,
+            "patience": 60,
+            "barrier_patience": None,
+            "barrier_select": "loss",
+        }
     )
     barrier, log = train_barrier(
         train, VehicleTorch(), GoalPolicy(), ts, gamma=1.0, angles=(2,), seed=0, progress=False
