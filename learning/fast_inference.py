@@ -134,12 +134,11 @@ class _Features:
         self._J[k0 + np.arange(self.m), self.n + np.arange(self.m)] = 1.0
         self._rows_cos = self.plain.size + np.arange(self.angles.size)
         self._rows_sin = self._rows_cos + self.angles.size
-        self._k0 = k0
-        self._buf = np.empty(dim)
+        self._k0, self.dim = k0, dim
 
     def raw(self, x: np.ndarray, u: np.ndarray | None) -> np.ndarray:
         """The raw features (dim,) at one (x, u) (a fresh array)."""
-        r = np.empty_like(self._buf)
+        r = np.empty(self.dim)
         p, k = self.plain.size, self.angles.size
         r[:p] = x[self.plain]
         a = x[self.angles]
@@ -170,9 +169,9 @@ class NumpyDynamics:
 
     def __init__(self, module: Any) -> None:
         self.features = f = _Features(module.features)
-        self.out_mean = module.out_mean.detach().double().numpy().copy()
-        self.out_std = module.out_std.detach().double().numpy().copy()
-        self.mlp = _MLP(module.mlp, f.mean, f.std, self.out_std, self.out_mean)
+        out_mean = module.out_mean.detach().double().numpy()
+        out_std = module.out_std.detach().double().numpy()
+        self.mlp = _MLP(module.mlp, f.mean, f.std, out_std, out_mean)
         self._key: bytes | None = None
         self._last: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
 
@@ -202,9 +201,9 @@ class NumpyPolicy:
 
     def __init__(self, module: Any) -> None:
         self.features = f = _Features(module.features)
-        self.out_mean = module.out_mean.detach().double().numpy().copy()
-        self.out_std = module.out_std.detach().double().numpy().copy()
-        self.mlp = _MLP(module.mlp, f.mean, f.std, self.out_std, self.out_mean)
+        out_mean = module.out_mean.detach().double().numpy()
+        out_std = module.out_std.detach().double().numpy()
+        self.mlp = _MLP(module.mlp, f.mean, f.std, out_std, out_mean)
         self.saturation = None if module.saturation is None else float(module.saturation)
         self.knee = float(module.saturation_knee)
         self._key: bytes | None = None
@@ -255,8 +254,7 @@ class NumpyBarrier:
 
     def __init__(self, module: Any) -> None:
         self.features = f = _Features(module.features)
-        self.scale = float(module.out_scale)
-        self.mlp = _MLP(module.mlp, f.mean, f.std, self.scale)
+        self.mlp = _MLP(module.mlp, f.mean, f.std, float(module.out_scale))
         self.n = self.features.n
 
     def rows(self, x: np.ndarray, u: np.ndarray) -> BarrierRows:

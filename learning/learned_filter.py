@@ -20,7 +20,6 @@ import torch
 from safefilter.filter import ICBFFilter
 from safefilter.integral_law import TrackingLaw
 from safefilter.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
-from safefilter.systems.base import position_index
 from safefilter.torch_models import TorchBarrier, TorchDynamics, TorchPolicy
 from solvers.exceptions import ProblemError
 
@@ -228,8 +227,6 @@ def supervised_filter_from_run(
     model). ``supervisor_options`` go to ``DeadlockSupervisor``; call ``reset()``
     between trajectories."""
     filt = filter_from_run(run, mode=mode, barrier=barrier, **filter_options)
-    policy = GoalSwitchingPolicy(
-        filt.law.policy, goal=run.system.goal, position_index=position_index(run.system)
-    )
+    policy = GoalSwitchingPolicy.for_system(filt.law.policy, run.system)
     filt.law = TrackingLaw(policy, filt.dynamics, run.gain)
     return DeadlockSupervisor(run.system, filt, policy, dt=run.dt, **(supervisor_options or {}))

@@ -26,7 +26,6 @@ from safefilter.filter import ICBFFilter
 from safefilter.oracle import oracle_filter
 from safefilter.simulation import simulate, trajectory_metrics
 from safefilter.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
-from safefilter.systems.base import position_index
 from safefilter.torch_models import TorchPolicy
 from solvers.exceptions import ProblemError
 
@@ -173,11 +172,7 @@ def _oracle(system: Any, policy: Any, preset: Preset) -> ICBFFilter:
 
 def _supervised_oracle(system: Any, nominal: Any, preset: Preset) -> DeadlockSupervisor:
     """The oracle filter around ``nominal`` under the deadlock supervisor."""
-    policy = (
-        GoalSwitchingPolicy(nominal)
-        if hasattr(nominal, "goal")
-        else GoalSwitchingPolicy(nominal, goal=system.goal, position_index=position_index(system))
-    )
+    policy = GoalSwitchingPolicy.for_system(nominal, system)
     return DeadlockSupervisor(system, _oracle(system, policy, preset), policy, dt=preset.data.dt)
 
 

@@ -61,6 +61,7 @@ import numpy as np
 from solvers.exceptions import ProblemError
 
 from .integrators import rk4_step
+from .systems.base import position_index
 
 __all__ = ["GoalSwitchingPolicy", "DeadlockSupervisor", "SupervisorInfo", "SIDES", "ROLLOUT_ANGLES"]
 
@@ -103,6 +104,15 @@ class GoalSwitchingPolicy:
                 )
         self.current: Any = policy
         self._shift: np.ndarray | None = None
+
+    @classmethod
+    def for_system(cls, policy: Any, system: Any) -> GoalSwitchingPolicy:
+        """``policy`` made steerable toward subgoals of ``system``: its ``goal`` field
+        replaced when it has one, else its position input shifted (``system.goal`` and
+        the system's position indices)."""
+        if dataclasses.is_dataclass(policy) and hasattr(policy, "goal"):
+            return cls(policy)
+        return cls(policy, goal=system.goal, position_index=position_index(system))
 
     @property
     def goal(self) -> np.ndarray:
@@ -316,19 +326,17 @@ class DeadlockSupervisor:
         return dist
 
     def _rollout_goal(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """The candidate subgoal whose rollout scores best (``side="rollout"``)."""
-        best, choice = math.inf, self._rotated(p, self.rollout_angles[0], self.subgoal_distance)
+        """The candidate subgoal whose rollout scores best (``side="rollout"``; ties go to
+        the first of ``rollout_angles``)."""
+        candidates = [self._rotated(p, a, self.subgoal_distance) for a in self.rollout_angles]
         try:
-            for angle in self.rollout_angles:
-                cand = self._rotated(p, angle, self.subgoal_distance)
-                score = self._rollout_score(
-                    np.array(x, dtype=float), np.array(u, dtype=float), cand
-                )
-                if score < best:
-                    best, choice = score, cand
+            scores = [
+                self._rollout_score(np.array(x, dtype=float), np.array(u, dtype=float), c)
+                for c in candidates
+            ]
         finally:
             self.policy.set_goal(None)
-        return choice
+        return candidates[int(np.argmin(scores))]
 
     def _escape_goal(self, p: np.ndarray) -> np.ndarray:
         """The escape subgoal: the goal direction rotated by ±``angle`` (``side`` picks the
@@ -339,13 +347,9 @@ class DeadlockSupervisor:
         p2 = p[:2]
         z = p[2 : self.system.obstacles.dim]
         d = goal - p2
-        norm = float(np.linalg.norm(d))
-        d = d / norm if norm > 1e-9 else np.array([1.0, 0.0])
 
-        def rotate(a: float) -> np.ndarray:
-            return np.array(
-                [d[0] * math.cos(a) - d[1] * math.sin(a), d[0] * math.sin(a) + d[1] * math.cos(a)]
-            )
+        def at(sign: float, distance: float) -> np.ndarray:
+            return self._rotated(p, sign * self.angle, distance)[:2]
 
         obs = self.system.obstacles
         nearest = int(np.argmin(np.linalg.norm(obs.centers[:, :2] - p2, axis=1) - obs.radii))
@@ -361,12 +365,12 @@ class DeadlockSupervisor:
         else:
             sides = (1.0, -1.0)
         if len(sides) == 1:
-            sub = p2 + self.subgoal_distance * rotate(sides[0] * self.angle)
+            sub = at(sides[0], self.subgoal_distance)
         else:
-            best, side, sub = np.inf, sides[0], p2 + self.subgoal_distance * rotate(self.angle)
+            best, side, sub = np.inf, sides[0], at(1.0, self.subgoal_distance)
             for sign in sides:
                 for dist in (0.6 * self.subgoal_distance, self.subgoal_distance):
-                    cand = p2 + dist * rotate(sign * self.angle)
+                    cand = at(sign, dist)
                     if self._segment_clearance(p2, cand, z) < self.clearance:
                         continue
                     score = dist + float(np.linalg.norm(goal - cand))

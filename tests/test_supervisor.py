@@ -40,6 +40,20 @@ def test_goal_switching_policy_swaps_and_restores_goal() -> None:
         GoalSwitchingPolicy(lambda x: x)
 
 
+def test_for_system_replaces_a_goal_field_and_shifts_any_other_policy() -> None:
+    veh = sf.Vehicle()
+    replaced = GoalSwitchingPolicy.for_system(sf.VehicleGoToGoal(), veh)
+    nominal = sf.VehicleGoToGoal()
+    shifted = GoalSwitchingPolicy.for_system(lambda x: nominal(x), veh)
+    sub = np.array([0.3, -0.2])
+    x = np.array([0.7, 0.4, 1.0])
+    replaced.set_goal(sub)
+    shifted.set_goal(sub)
+    assert np.allclose(replaced.current.goal, sub)  # the dataclass field was replaced
+    assert np.allclose(shifted(x), nominal(x - np.r_[sub, 0.0]))  # the input was shifted
+    assert np.allclose(shifted(x), replaced(x))
+
+
 def test_shifted_policy_equals_goal_replacement_for_translation_invariant_law() -> None:
     nominal = sf.VehicleGoToGoal()
     shifted = GoalSwitchingPolicy(lambda x: nominal(x), goal=np.zeros(2), position_index=[0, 1])

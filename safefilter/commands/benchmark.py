@@ -40,7 +40,6 @@ from ..filter import ICBFFilter
 from ..integral_law import TrackingLaw
 from ..oracle import oracle_filter
 from ..supervisor import DeadlockSupervisor, GoalSwitchingPolicy
-from ..systems.base import position_index
 from ..systems.registry import make_system
 
 __all__ = ["main", "ALL_METHODS", "build"]
@@ -126,19 +125,11 @@ def build(
         run = _load(run_dir)
         pi: Any = numpy_adapters(run.dynamics, run.policy, run.barrier)[1]
         if sup:
-            pi = GoalSwitchingPolicy(
-                pi, goal=run.system.goal, position_index=position_index(run.system)
-            )
+            pi = GoalSwitchingPolicy.for_system(pi, run.system)
         return run.system, _oracle_controller(run.system, system_name, pi, dt, sup, run.gain)
     if base == "oracle":
         nominal = system.nominal()
-        policy: Any = nominal
-        if sup and hasattr(nominal, "goal"):
-            policy = GoalSwitchingPolicy(nominal)
-        elif sup:
-            policy = GoalSwitchingPolicy(
-                nominal, goal=system.goal, position_index=position_index(system)
-            )
+        policy: Any = GoalSwitchingPolicy.for_system(nominal, system) if sup else nominal
         return system, _oracle_controller(system, system_name, policy, dt, sup)
     if base in FILTER_VARIANTS:
         if run_dir is None:
@@ -163,7 +154,7 @@ def build(
             structured_rows="multi" if multi else "softmin",
         )
         if sup:
-            pol = GoalSwitchingPolicy(pol, goal=system.goal, position_index=position_index(system))
+            pol = GoalSwitchingPolicy.for_system(pol, system)
         opts: dict[str, Any] = dict(dt=run.dt, gamma=STRUCTURED_GAMMA if structured else run.gamma)
         if base in ("learned-cf", "learned-struct-cf"):
             opts["mode"] = "closed_form"
