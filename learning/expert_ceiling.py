@@ -7,7 +7,8 @@ true system from the run's evaluation starts, *without obstacles*, with
 - the expert itself (inputs as it plans them: unbounded, unless the run's
   ``expert_input_set``),
 - the expert with its inputs saturated exactly as π_θ's are
-  (``learning.networks.soft_knee_saturation``, the radius and knee of π_θ),
+  (``learning.networks.soft_knee_saturation`` with π_θ's radius and knee, or
+  ``priority_saturation`` where π_θ keeps some inputs first),
 - π_θ itself,
 
 and reports each one's success (position within the goal tolerance before T)
@@ -37,16 +38,25 @@ from .presets import Preset
 __all__ = ["saturate", "goal_reaching", "expert_ceiling", "main"]
 
 
-def saturate(u: np.ndarray, radius: float, knee: float = 0.0) -> np.ndarray:
-    """π_θ's radial saturation of one input u (m,) (``soft_knee_saturation``: untouched
-    up to ‖u‖ = knee·r, then bent smoothly toward r; knee 0 is r·tanh(‖u‖/r))."""
+def saturate(
+    u: np.ndarray,
+    radius: float,
+    knee: float = 0.0,
+    priority: tuple[int, ...] = (),
+    fraction: float = 0.8,
+) -> np.ndarray:
+    """π_θ's saturation of one input u (m,): radial (``soft_knee_saturation``: untouched
+    up to ‖u‖ = knee·r, then bent smoothly toward r; knee 0 is r·tanh(‖u‖/r)), or with
+    ``priority`` inputs kept first (``priority_saturation``, within fraction·r)."""
     import torch
 
-    from .networks import soft_knee_saturation
+    from .networks import priority_saturation, soft_knee_saturation
 
     if not math.isfinite(radius):
         return u
     z = torch.as_tensor(np.asarray(u, dtype=float)[None])
+    if priority:
+        return priority_saturation(z, radius, tuple(priority), fraction)[0].numpy()
     return soft_knee_saturation(z, radius, knee)[0].numpy()
 
 
@@ -102,6 +112,8 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
     pi_net: Any = run.policy
     radius = math.inf if pi_net.saturation is None else float(pi_net.saturation)
     knee = float(pi_net.saturation_knee)
+    priority = tuple(getattr(pi_net, "saturation_priority", ()))
+    fraction = float(getattr(pi_net, "saturation_priority_fraction", 0.8))
     expert = NMPC(
         run.system,
         dt=data.dt,
@@ -130,7 +142,7 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
     rows = {
         "expert": goal_reaching(controller=plan, reset=expert.reset, desc="expert", **common),
         "expert, saturated like π_θ": goal_reaching(
-            controller=lambda x, u: saturate(plan(x, u), radius, knee),
+            controller=lambda x, u: saturate(plan(x, u), radius, knee, priority, fraction),
             reset=expert.reset,
             desc="expert saturated",
             **common,
@@ -142,6 +154,8 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
         "system": run.system.name,
         "saturation_radius": radius,
         "saturation_knee": knee,
+        "saturation_priority": list(priority),
+        "saturation_priority_fraction": fraction,
         "obstacles": "ignored (free space)",
         "rows": rows,
     }

@@ -196,8 +196,24 @@ class NumpyDynamics:
         return self.mlp.value(self.features.raw(x, u))
 
 
+def _tanh_ball(z: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``y = c·tanh(s/c)·z/s`` (s = ‖z‖), ∂y/∂z and ∂y/∂c.
+
+    ``∂y/∂z = g I + (g'/s) z zᵀ`` with g = ψ/s, ψ = c·tanh(s/c), g' = (ψ' s − ψ)/s²;
+    ``∂y/∂c = (tanh(s/c) − (s/c)(1 − tanh²(s/c))) z/s``.
+    """
+    s = float(np.sqrt(z @ z + 1e-12))
+    t = np.tanh(s / c)
+    psi, dpsi = c * t, 1.0 - t * t
+    g = psi / s
+    dg = (dpsi * s - psi) / (s * s)
+    jac = g * np.eye(z.size) + (dg / s) * np.outer(z, z)
+    return g * z, jac, (t - (s / c) * dpsi) * z / s
+
+
 class NumpyPolicy:
-    """``π_θ(x)`` (m,) from a ``PolicyNet`` (with its smooth radial saturation) and ∂π/∂x."""
+    """``π_θ(x)`` (m,) from a ``PolicyNet`` (with its smooth radial or priority saturation)
+    and ∂π/∂x."""
 
     def __init__(self, module: Any) -> None:
         self.features = f = _Features(module.features)
@@ -206,6 +222,9 @@ class NumpyPolicy:
         self.mlp = _MLP(module.mlp, f.mean, f.std, out_std, out_mean)
         self.saturation = None if module.saturation is None else float(module.saturation)
         self.knee = float(module.saturation_knee)
+        self.priority = tuple(getattr(module, "saturation_priority", ()))
+        self.fraction = float(getattr(module, "saturation_priority_fraction", 0.8))
+        self.rest = tuple(i for i in range(module.input_dim) if i not in self.priority)
         self._key: bytes | None = None
         self._last: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
 
@@ -224,6 +243,9 @@ class NumpyPolicy:
         J = Jy @ Jr
         if self.saturation is None:
             return raw, J
+        if self.priority:
+            out, S = self._priority(raw)
+            return out, S @ J
         # π = g(s) z, s = ‖z‖, g = ψ(s)/s (learning.networks.soft_knee_saturation);
         # ∂π/∂z = g I + g'(s) z zᵀ/s, g' = (ψ'(s) s − ψ(s))/s²
         r = self.saturation
@@ -237,6 +259,22 @@ class NumpyPolicy:
         dg = (dpsi * s - psi) / (s * s)
         S = g * np.eye(raw.size) + (dg / s) * np.outer(raw, raw)
         return g * raw, S @ J
+
+    def _priority(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``learning.networks.priority_saturation`` of z (m,) and its Jacobian (m, m)."""
+        r = float(self.saturation)  # type: ignore[arg-type]
+        keep, rest = list(self.priority), list(self.rest)
+        p, Sp, _ = _tanh_ball(z[keep], self.fraction * r)
+        b = float(np.sqrt(r * r - p @ p))
+        o, So, dodb = _tanh_ball(z[rest], b)
+        db = -(p @ Sp) / b  # ∂b/∂z_p (k,)
+        out = np.empty_like(z)
+        out[keep], out[rest] = p, o
+        S = np.zeros((z.size, z.size))
+        S[np.ix_(keep, keep)] = Sp
+        S[np.ix_(rest, rest)] = So
+        S[np.ix_(rest, keep)] = np.outer(dodb, db)
+        return out, S
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=float)

@@ -170,18 +170,26 @@ def run_barrier(run: LearnedRun, barrier: str = "network") -> Any:
     raise ProblemError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
 
 
+LOOKAHEAD_MARGIN = 0.005
+"""μ of the neural h_θ's look-ahead guard (``ICBFFilter(lookahead_margin=...)``): a
+quarter of the margin h_θ is trained to keep on safe samples (``train_barrier``'s
+``margin`` 0.02), so the predicted state stays off the bottom of its wall."""
+
+
 def guard_options(system: Any, barrier: str = "network") -> dict[str, Any]:
     """The ``ICBFFilter`` guards every learned filter runs with: U is known, so the
     discrete step is kept in U (``input_set``) and inside {h(x, ·) ≥ 0}
     (``barrier_guard``); the neural h_θ's wall is thinner than one step, so its
     filter also checks the predicted state (``lookahead_guard``, backup the centre
-    of U). ``barrier`` is one of ``BARRIERS``."""
+    of U, margin ``LOOKAHEAD_MARGIN``). ``barrier`` is one of ``BARRIERS``."""
     if barrier not in BARRIERS:
         raise ProblemError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
+    network = barrier == "network"
     return {
         "input_set": system.input_set,
         "barrier_guard": True,
-        "lookahead_guard": barrier == "network",
+        "lookahead_guard": network,
+        "lookahead_margin": LOOKAHEAD_MARGIN if network else 0.0,
     }
 
 

@@ -146,6 +146,36 @@ def soft_knee_saturation(z: torch.Tensor, radius: float, knee: float = 0.0) -> t
     return z * torch.where(norm > a, bent / norm, torch.ones_like(norm))
 
 
+def _tanh_ball(z: torch.Tensor, radius: torch.Tensor | float) -> torch.Tensor:
+    """``c·tanh(‖z‖/c)·z/‖z‖`` (radius c may be a tensor broadcasting against ‖z‖)."""
+    norm = torch.sqrt((z * z).sum(-1, keepdim=True) + 1e-12)
+    return z * (radius * torch.tanh(norm / radius) / norm)
+
+
+def priority_saturation(
+    z: torch.Tensor, radius: float, priority: tuple[int, ...], fraction: float
+) -> torch.Tensor:
+    """Saturate z (..., m) into the ball ‖·‖ < r, the ``priority`` coordinates first.
+
+    With z = (z_p, z_o): ``p = a·tanh(‖z_p‖/a)·z_p/‖z_p‖``, a = ``fraction``·r, then
+    ``o = b·tanh(‖z_o‖/b)·z_o/‖z_o‖`` with the radius left over, b = √(r² − ‖p‖²). The
+    priority inputs keep their value while it is small against a; the others give way.
+    [choice] On the vehicle the steering δ alone sets the path's curvature tan δ / L:
+    a radial saturation of the expert's (v, δ) ≈ (2, 0.8) keeps its direction in input
+    space and so cuts δ to ~0.17 (turning radius 0.18 → 0.6 m), and the car circles
+    the goal; keeping δ and slowing down follows the expert's path.
+    """
+    r, a = float(radius), float(fraction) * float(radius)
+    m = z.shape[-1]
+    keep = torch.as_tensor(priority, dtype=torch.long, device=z.device)
+    rest = torch.as_tensor([i for i in range(m) if i not in priority], dtype=torch.long)
+    rest = rest.to(z.device)
+    p = _tanh_ball(z.index_select(-1, keep), a)
+    b = torch.sqrt(r * r - (p * p).sum(-1, keepdim=True))
+    o = _tanh_ball(z.index_select(-1, rest), b)
+    return torch.zeros_like(z).index_copy(-1, keep, p).index_copy(-1, rest, o)
+
+
 class PolicyNet(nn.Module):
     """π_θ(x) = sat(μ_u + σ_u ⊙ MLP(features(x))), (N, m) in input units.
 
@@ -154,6 +184,9 @@ class PolicyNet(nn.Module):
     zero-order-hold step leaves U between samples (see learning.training). With the
     knee a = ``saturation_knee``·r the output is untouched up to ‖z‖ = a and bends
     smoothly (C¹) toward r above it (``soft_knee_saturation``); a = 0 is r·tanh(‖z‖/r).
+    With ``saturation_priority`` (input indices) the saturation is
+    ``priority_saturation`` instead: those inputs first, within
+    ``saturation_priority_fraction``·r, the rest in the radius left (knee 0 only).
     """
 
     kind = "policy"
@@ -169,9 +202,28 @@ class PolicyNet(nn.Module):
         angle_indices: tuple[int, ...] = (),
         saturation: float | None = None,
         saturation_knee: float = 0.0,
+        saturation_priority: tuple[int, ...] = (),
+        saturation_priority_fraction: float = 0.8,
     ):
         super().__init__()
         self.state_dim, self.input_dim = int(state_dim), int(input_dim)
+        priority = tuple(sorted({int(i) for i in saturation_priority}))
+        if priority and not (
+            all(0 <= i < self.input_dim for i in priority) and len(priority) < self.input_dim
+        ):
+            raise ProblemError(
+                f"saturation_priority must be input indices in [0, {self.input_dim}) leaving "
+                f"at least one input out, got {saturation_priority!r}"
+            )
+        if priority and float(saturation_knee) != 0.0:
+            raise ProblemError("saturation_priority needs saturation_knee = 0 (tanh form)")
+        if not (0.0 < float(saturation_priority_fraction) < 1.0):
+            raise ProblemError(
+                "saturation_priority_fraction must lie in (0, 1), got "
+                f"{saturation_priority_fraction!r}"
+            )
+        self.saturation_priority = priority
+        self.saturation_priority_fraction = float(saturation_priority_fraction)
         self.hidden, self.activation = tuple(int(h) for h in hidden), activation
         if saturation is not None and not (float(saturation) > 0):
             raise ProblemError(f"saturation must be None or a positive radius, got {saturation}")
@@ -193,6 +245,10 @@ class PolicyNet(nn.Module):
         z = self.raw(x)
         if self.saturation is None:
             return z
+        if self.saturation_priority:
+            return priority_saturation(
+                z, self.saturation, self.saturation_priority, self.saturation_priority_fraction
+            )
         return soft_knee_saturation(z, self.saturation, self.saturation_knee)
 
     def fit_normalization(self, x: torch.Tensor, u: torch.Tensor) -> None:
@@ -253,7 +309,12 @@ NETWORKS: dict[str, type[nn.Module]] = {
 
 def _arch(module: Any) -> dict[str, Any]:
     extra = (
-        {"saturation": module.saturation, "saturation_knee": module.saturation_knee}
+        {
+            "saturation": module.saturation,
+            "saturation_knee": module.saturation_knee,
+            "saturation_priority": list(module.saturation_priority),
+            "saturation_priority_fraction": module.saturation_priority_fraction,
+        }
         if module.kind == "policy"
         else {}
     )
@@ -276,6 +337,10 @@ def build_network(arch: dict[str, Any]) -> nn.Module:
             {
                 "saturation": arch.get("saturation"),
                 "saturation_knee": float(arch.get("saturation_knee", 0.0)),
+                "saturation_priority": tuple(arch.get("saturation_priority", ())),
+                "saturation_priority_fraction": float(
+                    arch.get("saturation_priority_fraction", 0.8)
+                ),
             }
             if arch["kind"] == "policy"
             else {}

@@ -61,7 +61,8 @@ class DataSettings:
     expert_input_set: bool = False
     """D_c: the expert keeps ‖u‖ ≤ r_U (NMPC ``constraints="input"``; obstacles still
     ignored). False is the paper's expert, which ignores U: saturated into U it reaches
-    the goal from 44/100 vehicle starts in free space (``learning.expert_ceiling``)."""
+    the goal from 94/100 vehicle starts in free space with the steering kept first,
+    44/100 radially (``learning.expert_ceiling``, ``policy_saturation_priority``)."""
     nmpc_horizon: int = 20
     """D_c: NMPC prediction horizon (steps)."""
     nmpc_solver: str = "ipopt"
@@ -154,6 +155,15 @@ class TrainSettings:
     0.8 lifted the learned filter from 42 to 50/100 there, but on the ``paper`` preset
     its retrained h_θ scored 99.18% and let the car 2.6 mm into an obstacle, so the
     default stays 0 (README, "Where our measurements disagree")."""
+    policy_saturation_priority: bool = True
+    """Saturate the system's ``saturation_priority`` inputs first (the vehicle's steering;
+    ``learning.networks.priority_saturation``, tanh form, knee ignored) where the system
+    declares them; radial otherwise. [choice] Measured on the vehicle (``paper``
+    expert, free space, 100 evaluation starts, ``python -m learning.expert_ceiling``):
+    the expert saturated radially reaches the goal from 44/100 starts, with the steering
+    kept first (fraction 0.8) from 94/100; the same π_θ network 30 → 79/100."""
+    policy_priority_fraction: float = 0.8
+    """The priority inputs are saturated within this fraction of π_θ's radius."""
     policy_rotation_copies: int = 0
     """D_c for π_θ: add this many copies of every expert trajectory, each rotated about
     the goal by its own random angle (``learning.augment``). Only for systems with that
@@ -219,6 +229,10 @@ class TrainSettings:
         if not (0.0 <= self.policy_saturation_knee < 1.0):
             raise ProblemError(
                 f"policy_saturation_knee must lie in [0, 1), got {self.policy_saturation_knee}"
+            )
+        if not (0.0 < self.policy_priority_fraction < 1.0):
+            raise ProblemError(
+                f"policy_priority_fraction must lie in (0, 1), got {self.policy_priority_fraction}"
             )
         if not isinstance(self.policy_rotation_copies, int) or self.policy_rotation_copies < 0:
             raise ProblemError(
@@ -392,9 +406,10 @@ PRESETS: dict[str, Preset] = {
     ),
 }
 # [choice] The paper preset with an expert that keeps the input set (obstacles still
-# ignored). Measured on the vehicle: π_θ reaches the goal in free space from 73/100
-# starts instead of 40/100, and the structured learned filter from 45/100 instead of
-# 23/100 among the obstacles (the oracle with the hand-written nominal: 49/100).
+# ignored). Measured on the vehicle with π_θ's radial saturation: π_θ reached the goal
+# in free space from 73/100 starts instead of 30/100; with the steering-first
+# saturation (today's default) the two presets are level: 80/100 and 79/100
+# (``python -m learning.expert_ceiling RUN``).
 PRESETS["paper-input"] = PRESETS["paper"].replace(
     name="paper-input", data={"expert_input_set": True}
 )

@@ -201,6 +201,16 @@ def _fit(
     return log
 
 
+def _saturation_shape(settings: TrainSettings, priority: tuple[int, ...]) -> dict[str, Any]:
+    """PolicyNet's saturation keywords: priority form (knee 0) or radial with the knee."""
+    if settings.policy_saturation_priority and priority:
+        return {
+            "saturation_priority": tuple(priority),
+            "saturation_priority_fraction": settings.policy_priority_fraction,
+        }
+    return {"saturation_knee": settings.policy_saturation_knee}
+
+
 def _tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
 
@@ -302,12 +312,15 @@ def train_policy(
     device: torch.device | str | None = None,
     progress: bool = True,
     input_radius: float | None = None,
+    saturation_priority: tuple[int, ...] = (),
 ) -> tuple[PolicyNet, TrainingLog]:
     """Fit π_θ to D_c (``states`` (N, n), ``inputs`` (N, m), ``trajectory`` (N,)).
 
     The regression is on the raw output; with ``settings.policy_saturation`` and
     ``input_radius`` r_U, the module's output is saturated to ``policy_saturation·r_U``
-    (untouched below ``policy_saturation_knee`` of that radius).
+    (untouched below ``policy_saturation_knee`` of that radius), the
+    ``saturation_priority`` inputs first where given and
+    ``settings.policy_saturation_priority`` (``learning.networks.priority_saturation``).
     """
     device = select_device(device)
     states, inputs = np.asarray(data["states"]), np.asarray(data["inputs"])
@@ -335,7 +348,7 @@ def train_policy(
         inputs.shape[1],
         angle_indices=angles,
         saturation=sat,
-        saturation_knee=settings.policy_saturation_knee,
+        **_saturation_shape(settings, saturation_priority),
     ).to(device)
     model.fit_normalization(x, u)
     sigma: torch.Tensor = model.out_std
@@ -572,6 +585,7 @@ def train_all(
             dev,
             progress,
             float(system.input_set.radius),
+            tuple(getattr(system, "saturation_priority", ())),
         )
         log.write(model_dir)
         augmentation = {

@@ -141,8 +141,9 @@ class ICBFFilter:
         u) -> (k,)`` where the barrier has it (values only), else ``barrier.rows``.
     lookahead_guard : bool
         When True, the step is also checked in discrete time: with the filter's own
-        model, ``x⁺ = x + Δt F(x, u_next)``, it must keep ``min_i h_i(x⁺, u_next) ≥ 0``
-        (and, with ``barrier_guard``, pass that guard's test at x). A step
+        model, ``x⁺ = x + Δt F(x, u_next)``, it must keep ``min_i h_i(x⁺, u_next) ≥ τ``
+        and ``min_i h_i(x⁺, u_b) ≥ τ`` (τ = 0 unless ``lookahead_margin``; and, with
+        ``barrier_guard``, pass that guard's test at x). A step
         that does not is moved toward the backup input u_b (``backup_input``, default
         the centre of ``input_set``) by bisection, to the first fraction that passes,
         or to u_b itself when none does; the result says ``guarded``. [choice] A
@@ -157,11 +158,23 @@ class ICBFFilter:
         already where the learned h < 0): a recovery rule that took any step the model
         predicted to raise h from there let the supervised learned vehicle back 1.7 cm
         into an obstacle (measured), so the car waits for the supervisor's next
-        escape instead. Costs one F and one barrier value per step (the Euler
+        escape instead. Costs one F and two barrier values per step, three with a
+        margin (the Euler
         prediction: on the learned vehicle's 100 evaluation starts it gave the same outcomes
         as RK4, with a quarter of the F evaluations).
     backup_input : (m,) array or None
         u_b for ``lookahead_guard``; None is the centre of ``input_set``.
+    lookahead_margin : float
+        μ ≥ 0 (units of h) for ``lookahead_guard``. A step u passes when, with
+        τ = min(μ, max(0, min_i h_i(x, u_b))), both ``min_i h_i(x⁺, u) ≥ τ`` and
+        ``min_i h_i(x⁺, u_b) ≥ τ``: the predicted state keeps a margin while there is
+        room for one, and the backup input stays safe there, so the car is never
+        parked where even u_b fails the test (it would wait at u_b for ever). Near the
+        bottom of the margin τ is the backup's own value now: a step may not lower it,
+        and one that raises it (driving away) passes. [choice] Measured on the learned
+        vehicle with the supervisor (``paper`` preset, 100 benchmark starts): with the
+        candidate's test alone, 10 of 20 failures were such parks 1.5–2.5 cm from an
+        obstacle; see README for the figures with μ = 0.005.
     """
 
     def __init__(
@@ -188,6 +201,7 @@ class ICBFFilter:
         barrier_guard: bool = False,
         lookahead_guard: bool = False,
         backup_input: Any = None,
+        lookahead_margin: float = 0.0,
     ) -> None:
         if mode not in MODES:
             raise ProblemError(f"mode must be one of {MODES}, got {mode!r}")
@@ -227,6 +241,11 @@ class ICBFFilter:
         self.input_set = input_set
         self.barrier_guard = bool(barrier_guard)
         self.lookahead_guard = bool(lookahead_guard)
+        if not (math.isfinite(float(lookahead_margin)) and float(lookahead_margin) >= 0.0):
+            raise ProblemError(
+                f"lookahead_margin must be finite and >= 0, got {lookahead_margin!r}"
+            )
+        self.lookahead_margin = float(lookahead_margin)
         self._backup: np.ndarray | None = None
         if backup_input is not None:
             self._backup = np.asarray(backup_input, dtype=float).reshape(-1)
@@ -398,13 +417,18 @@ class ICBFFilter:
     def _lookahead_guard(
         self, x: np.ndarray, u_next: np.ndarray, h_now: np.ndarray
     ) -> tuple[np.ndarray, bool]:
-        """Move ``u_next`` toward u_b (bisection) until the predicted state is safe,
-        ``min_i h_i(x⁺, u) ≥ 0`` (see the class doc)."""
+        """Move ``u_next`` toward u_b (bisection) until the predicted state passes,
+        ``min_i h_i(x⁺, u) ≥ τ`` and ``min_i h_i(x⁺, u_b) ≥ τ`` (see the class doc)."""
         values, dyn, dt = self._barrier_values, self.dynamics, self.dt
+        backup = self._backup
+        assert backup is not None  # checked in __init__, its shape in _bind
+        tau = 0.0
+        if self.lookahead_margin > 0.0:
+            tau = min(self.lookahead_margin, max(0.0, float(np.min(values(x, backup)))))
 
         def predicted_safe(candidate: np.ndarray) -> bool:
             x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
-            return _passes(values, x_next, candidate, 0.0)
+            return _passes(values, x_next, candidate, tau) and _passes(values, x_next, backup, tau)
 
         # u_next has passed the barrier guard's test at x already: only x⁺ is new
         if predicted_safe(u_next):
@@ -415,8 +439,6 @@ class ICBFFilter:
         def ok(candidate: np.ndarray) -> bool:
             return predicted_safe(candidate) and (now is None or _passes(values, x, candidate, now))
 
-        backup = self._backup
-        assert backup is not None  # checked in __init__, its shape in _bind
         if not ok(backup):
             return backup.copy(), True
         return _last_passing(ok, backup, u_next, self.LOOKAHEAD_BISECTIONS), True

@@ -445,3 +445,81 @@ def test_lookahead_guard_takes_the_backup_when_nothing_passes_and_needs_one() ->
     )
     with pytest.raises(ProblemError, match=r"backup_input must have shape \(2,\)"):
         wrong.step(np.zeros(2), np.zeros(2))
+
+
+class _TiltedWall(_WallBarrier):
+    """The wall of ``_WallBarrier`` shifted by the input: h(x, u) = clip(k(1 − x₀) + c·u₀,
+    −δ, δ). With c > kΔt driving at u₀ > 0 raises h(x⁺, u) although x⁺ moves toward the
+    wall, so a candidate step can pass at x⁺ where the backup u_b = 0 would not
+    (h(x⁺, 0) < 0 beyond x₀ = 1; the candidate test alone lets the state reach 1.2)."""
+
+    def __init__(self, k: float = 10.0, delta: float = 0.02, tilt: float = 2.0) -> None:
+        super().__init__(k, delta)
+        self.tilt = tilt
+
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        raw = self.k * (1.0 - x[0]) + self.tilt * u[0]
+        return np.array([np.clip(raw, -self.delta, self.delta)])
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> sf.BarrierRows:
+        h = self.values(x, u)
+        inside = abs(h[0]) < self.delta
+        return sf.BarrierRows(
+            h,
+            np.array([[-self.k if inside else 0.0, 0.0]]),
+            np.array([[self.tilt if inside else 0.0, 0.0]]),
+        )
+
+
+def _drive_to_wall(barrier: Any, margin: float, steps: int = 60) -> np.ndarray:
+    """ẋ = u toward x₀ = 1 (the law drives u to (1, 0)) with the look-ahead guard."""
+    filt = sf.ICBFFilter(
+        lambda x, u: np.asarray(u, dtype=float),
+        barrier,
+        lambda x, u, f=None: 10.0 * (np.array([1.0, 0.0]) - u),
+        dt=0.1,
+        gamma=1.0,
+        mode="closed_form",
+        input_set=sf.Ball(np.zeros(2), 2.0),
+        barrier_guard=True,
+        lookahead_guard=True,
+        lookahead_margin=margin,
+    )
+    x, u, states = np.zeros(2), np.zeros(2), []
+    for _ in range(steps):
+        u, _ = filt.step(x, u)
+        x = x + 0.1 * u
+        states.append(x.copy())
+    return np.array(states)
+
+
+def test_lookahead_guard_keeps_the_backup_input_safe_at_the_predicted_state() -> None:
+    """Where driving on raises h(x, u), a step can pass for its own input while u_b
+    would fail at x⁺: the guard refuses it, so every visited state keeps
+    h(x, u_b) ≥ 0 (x₀ ≤ 1) and the car is never parked where u_b fails; it still
+    stops within about one step of the wall."""
+    barrier = _TiltedWall()
+    states = _drive_to_wall(barrier, margin=0.0)
+    assert all(barrier.values(x, np.zeros(2))[0] >= 0.0 for x in states)
+    assert states[:, 0].max() <= 1.0 + 1e-12
+    assert states[-1, 0] > 1.0 - 0.1 - 0.02
+
+
+def test_lookahead_margin_keeps_the_predicted_state_that_far_inside() -> None:
+    """With μ = 0.01 (half the wall's plateau δ = 0.02) every visited state keeps
+    h ≥ μ; with μ = 0 the car goes further, to h < μ; a negative μ is refused."""
+    barrier = _WallBarrier(k=10.0)
+    h = [barrier.values(x, np.zeros(2))[0] for x in _drive_to_wall(barrier, margin=0.01)]
+    assert min(h) >= 0.01 - 1e-12
+    h0 = [barrier.values(x, np.zeros(2))[0] for x in _drive_to_wall(barrier, margin=0.0)]
+    assert min(h0) < 0.01
+    with pytest.raises(ProblemError, match="lookahead_margin"):
+        sf.ICBFFilter(
+            lambda x, u: u,
+            barrier,
+            lambda x, u, f=None: u,
+            dt=0.1,
+            lookahead_guard=True,
+            backup_input=np.zeros(2),
+            lookahead_margin=-1.0,
+        )

@@ -214,5 +214,88 @@ def test_guard_options_pick_the_lookahead_for_the_neural_barrier_only() -> None:
     assert neural["lookahead_guard"] and not structured["lookahead_guard"]
     assert neural["barrier_guard"] and structured["barrier_guard"]
     assert neural["input_set"].radius == veh.input_radius
+    assert neural["lookahead_margin"] > 0.0 and structured["lookahead_margin"] == 0.0
     with pytest.raises(ProblemError, match="barrier must be one of"):
         guard_options(veh, "neural")
+
+
+def test_priority_saturation_keeps_the_priority_inputs_and_stays_in_the_ball() -> None:
+    """``priority_saturation``: every output lies inside the ball of radius r; a small
+    priority input passes almost unchanged (tanh), a large one stays below fraction·r;
+    the others fill what is left, ‖o‖ < √(r² − ‖p‖²); the vehicle's radially
+    saturated expert input (2, 0.8) keeps under a quarter of its steering, the priority
+    form 0.8·r·tanh(0.8/(0.8·r)) of it."""
+    from learning.networks import priority_saturation, soft_knee_saturation
+
+    r, f = 0.45, 0.8
+    z = torch.tensor(np.random.default_rng(0).standard_normal((500, 3)) * 2.0)
+    out = priority_saturation(z, r, (1,), f)
+    assert float(out.norm(dim=1).max()) < r
+    assert float(out[:, 1].abs().max()) < f * r
+    rest = torch.sqrt(r * r - out[:, 1] ** 2)
+    assert bool((out[:, [0, 2]].norm(dim=1) < rest).all())
+    small = priority_saturation(torch.tensor([[3.0, 0.01]]), r, (1,), f)
+    assert abs(float(small[0, 1]) - 0.01) < 1e-5
+    expert = torch.tensor([[2.0, 0.8]], dtype=torch.float64)
+    radial = soft_knee_saturation(expert, r)
+    kept = priority_saturation(expert, r, (1,), f)
+    assert float(radial[0, 1]) < 0.25 * 0.8
+    assert float(kept[0, 1]) == pytest.approx(f * r * np.tanh(0.8 / (f * r)), rel=1e-12)
+
+
+@pytest.mark.parametrize("priority", [(1,), (0,), (0, 2)])
+def test_numpy_policy_matches_torch_with_priority_saturation(priority: tuple[int, ...]) -> None:
+    """Values and ∂π/∂x of the numpy policy agree with autograd for the priority form
+    (outputs well beyond the radius exercise the coupling ∂o/∂z_p); the architecture
+    round-trips, an older one without the keys means radial, and bad indices or a knee
+    are refused."""
+    from learning.networks import build_network
+    from solvers.exceptions import ProblemError
+
+    m = 3 if len(priority) > 1 else 2
+    torch.manual_seed(0)
+    pol = _randomize(
+        PolicyNet(3, m, angle_indices=(2,), saturation=0.45, saturation_priority=priority), 5
+    )
+    with torch.no_grad():
+        pol.out_std.fill_(3.0)
+    tp, npol = TorchPolicy(pol, torch.float64), NumpyPolicy(pol)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        x = rng.standard_normal(3)
+        assert np.allclose(npol(x), tp(x), atol=1e-10)
+        assert np.allclose(npol.jacobian(x), tp.jacobian(x), atol=1e-8)
+    arch = pol.architecture()
+    assert tuple(arch["saturation_priority"]) == priority
+    rebuilt = build_network(arch)
+    assert rebuilt.saturation_priority == priority  # type: ignore[union-attr]
+    del arch["saturation_priority"]
+    assert build_network(arch).saturation_priority == ()  # type: ignore[union-attr]
+    with pytest.raises(ProblemError, match="saturation_priority"):
+        PolicyNet(3, 2, saturation=0.45, saturation_priority=(0, 1))
+    with pytest.raises(ProblemError, match="saturation_knee = 0"):
+        PolicyNet(3, 2, saturation=0.45, saturation_knee=0.5, saturation_priority=(1,))
+
+
+def test_train_policy_uses_the_systems_priority_unless_switched_off() -> None:
+    """``train_policy`` builds π_θ with the priority inputs it is given (the vehicle's
+    steering) when ``policy_saturation_priority``; radial with the knee otherwise."""
+    from learning.presets import TrainSettings
+    from learning.training import train_policy
+
+    rng = np.random.default_rng(0)
+    data = {
+        "states": rng.standard_normal((40, 3)),
+        "inputs": rng.standard_normal((40, 2)),
+        "trajectory": np.repeat(np.arange(4), 10),
+    }
+    on = TrainSettings(policy_epochs=1)
+    pol, _ = train_policy(data, on, (2,), 0, "cpu", False, 0.5, (1,))
+    assert pol.saturation_priority == (1,)
+    assert pol.saturation_priority_fraction == on.policy_priority_fraction
+    off = TrainSettings(
+        policy_epochs=1, policy_saturation_priority=False, policy_saturation_knee=0.5
+    )
+    pol, _ = train_policy(data, off, (2,), 0, "cpu", False, 0.5, (1,))
+    assert pol.saturation_priority == () and pol.saturation_knee == 0.5
+    assert sf.Vehicle().saturation_priority == (1,)

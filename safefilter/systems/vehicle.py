@@ -34,6 +34,9 @@ class Vehicle:
     name: str = "vehicle"
     state_dim: int = 3
     input_dim: int = 2
+    saturation_priority: tuple[int, ...] = (1,)
+    """Inputs a saturation into U keeps first (``learning.networks.priority_saturation``):
+    the steering δ, which alone sets the path's curvature tan δ / L; the speed gives way."""
 
     @property
     def input_set(self) -> Ball:
