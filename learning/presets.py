@@ -147,7 +147,9 @@ class TrainSettings:
     K·Δt = 1 makes u̇ so large that the zero-order-hold step overshoots the input set
     even with the analytic oracle (measured: 498 violation steps in 20 starts)."""
     policy_saturation_knee: float = 0.0
-    """π_θ's output is left untouched up to this fraction of the saturation radius
+    """Radial saturation only (systems without ``saturation_priority``, or
+    ``policy_saturation_priority=False``): π_θ's output is left untouched up to this
+    fraction of the saturation radius
     (``learning.networks.soft_knee_saturation``; 0: r·tanh(‖u‖/r), which also shrinks
     inputs well inside U). Measured on the vehicle (``paper-input`` expert, free space,
     100 starts): the expert saturated with knee 0 reaches the goal from 78/100 starts,
