@@ -27,6 +27,21 @@ def test_saturate_is_the_policy_networks_saturation(knee: float) -> None:
     np.testing.assert_array_equal(saturate(np.zeros(2), 0.45), np.zeros(2))
 
 
+def test_saturate_with_priority_is_the_policy_networks_priority_saturation() -> None:
+    """The expert ceiling's ``saturate`` with π_θ's priority inputs (the vehicle's
+    steering) equals the network's own output, and differs from the radial form."""
+    torch.manual_seed(0)
+    net = PolicyNet(3, 2, saturation=0.45, saturation_priority=(1,))
+    with torch.no_grad():
+        net.out_std.fill_(3.0)
+        x = torch.randn(50, 3)
+        raw, out = net.raw(x).double().numpy(), net(x).double().numpy()
+    got = np.stack([saturate(row, 0.45, 0.0, (1,), 0.8) for row in raw])
+    np.testing.assert_allclose(got, out, rtol=1e-5, atol=1e-7)
+    radial = np.stack([saturate(row, 0.45) for row in raw])
+    assert np.abs(radial - got).max() > 0.02
+
+
 def test_goal_reaching_counts_known_outcomes() -> None:
     vehicle = Vehicle()
     starts = vehicle.sample_initial_states(4, np.random.default_rng(1))
