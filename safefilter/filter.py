@@ -172,9 +172,10 @@ class ICBFFilter:
         parked where even u_b fails the test (it would wait at u_b for ever). Near the
         bottom of the margin τ is the backup's own value now: a step may not lower it,
         and one that raises it (driving away) passes. [choice] Measured on the learned
-        vehicle with the supervisor (``paper`` preset, 100 benchmark starts): with the
-        candidate's test alone, 10 of 20 failures were such parks 1.5–2.5 cm from an
-        obstacle; see README for the figures with μ = 0.005.
+        vehicle with the supervisor (``paper-input`` run of session 4, 100 benchmark
+        starts): with the candidate's test alone 14 of its 20 failures were such parks,
+        1.5–2.5 cm from an obstacle; with the backup test 7 (success 80 → 85/100), with
+        μ = 0.005 too 86/100, 0 collisions in each.
     """
 
     def __init__(
