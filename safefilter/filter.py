@@ -174,7 +174,7 @@ class ICBFFilter:
         and one that raises it (driving away) passes. [choice] Measured on the learned
         vehicle with the supervisor (``paper-input`` run of session 4, 100 benchmark
         starts): with the candidate's test alone 14 of its 20 failures were such parks,
-        1.5–2.5 cm from an obstacle; with the backup test 7 (success 80 → 85/100), with
+        1.5–2.8 cm from an obstacle; with the backup test 7 (success 80 → 85/100), with
         μ = 0.005 too 86/100, 0 collisions in each.
     """
 
