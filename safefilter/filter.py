@@ -158,8 +158,8 @@ class ICBFFilter:
         already where the learned h < 0): a recovery rule that took any step the model
         predicted to raise h from there let the supervised learned vehicle back 1.7 cm
         into an obstacle (measured), so the car waits for the supervisor's next
-        escape instead. Costs one F and two barrier values per step, three with a
-        margin (the Euler
+        escape instead. Costs one F and two barrier values per step, a third when a
+        step falls below the margin (the Euler
         prediction: on the learned vehicle's 100 evaluation starts it gave the same outcomes
         as RK4, with a quarter of the F evaluations).
     backup_input : (m,) array or None
@@ -423,13 +423,25 @@ class ICBFFilter:
         values, dyn, dt = self._barrier_values, self.dynamics, self.dt
         backup = self._backup
         assert backup is not None  # checked in __init__, its shape in _bind
-        tau = 0.0
-        if self.lookahead_margin > 0.0:
-            tau = min(self.lookahead_margin, max(0.0, float(np.min(values(x, backup)))))
+        mu = self.lookahead_margin
+        tau: list[float] = []  # τ, evaluated only when a step falls below μ (τ ≤ μ)
 
         def predicted_safe(candidate: np.ndarray) -> bool:
             x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
-            return _passes(values, x_next, candidate, tau) and _passes(values, x_next, backup, tau)
+            h = np.concatenate(
+                [
+                    np.asarray(values(x_next, candidate), dtype=float).reshape(-1),
+                    np.asarray(values(x_next, backup), dtype=float).reshape(-1),
+                ]
+            )
+            if not np.all(np.isfinite(h)):
+                return False
+            lowest = float(np.min(h))
+            if lowest >= mu:
+                return True
+            if not tau:
+                tau.append(min(mu, max(0.0, float(np.min(values(x, backup))))))
+            return lowest >= tau[0]
 
         # u_next has passed the barrier guard's test at x already: only x⁺ is new
         if predicted_safe(u_next):

@@ -523,3 +523,33 @@ def test_lookahead_margin_keeps_the_predicted_state_that_far_inside() -> None:
             backup_input=np.zeros(2),
             lookahead_margin=-1.0,
         )
+
+
+def test_lookahead_margin_is_relative_inside_the_band_so_the_car_can_leave_it() -> None:
+    """Already inside the margin band (h(x, u_b) = 0.004 < μ = 0.01): a small step away
+    from the wall (h rises to 0.009, still below μ) passes unguarded, where a fixed
+    threshold μ would hold the car at u_b for ever; a small step toward the wall is
+    held back so that h(x⁺, u_b) does not fall below its value now."""
+    barrier = _WallBarrier(k=10.0)
+
+    def filt(target: float) -> sf.ICBFFilter:
+        return sf.ICBFFilter(
+            lambda x, u: np.asarray(u, dtype=float),
+            barrier,
+            lambda x, u, f=None: 10.0 * (np.array([target, 0.0]) - u),
+            dt=0.1,
+            gamma=1.0,
+            mode="closed_form",
+            input_set=sf.Ball(np.zeros(2), 2.0),
+            barrier_guard=True,
+            lookahead_guard=True,
+            lookahead_margin=0.01,
+        )
+
+    x = np.array([0.9996, 0.0])
+    assert barrier.values(x, np.zeros(2))[0] == pytest.approx(0.004)
+    away, res = filt(-0.005).step(x, np.zeros(2))
+    assert not res.guarded and away[0] == pytest.approx(-0.005)
+    toward, res = filt(0.005).step(x, np.zeros(2))
+    assert res.guarded
+    assert barrier.values(x + 0.1 * toward, np.zeros(2))[0] >= 0.004 - 1e-12
