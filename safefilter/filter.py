@@ -424,16 +424,11 @@ class ICBFFilter:
         backup = self._backup
         assert backup is not None  # checked in __init__, its shape in _bind
         mu = self.lookahead_margin
-        tau: list[float] = []  # τ, evaluated only when a step falls below μ (τ ≤ μ)
+        tau: list[float] = []  # τ, evaluated only when a value falls below μ (τ ≤ μ)
 
-        def predicted_safe(candidate: np.ndarray) -> bool:
-            x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
-            h = np.concatenate(
-                [
-                    np.asarray(values(x_next, candidate), dtype=float).reshape(-1),
-                    np.asarray(values(x_next, backup), dtype=float).reshape(-1),
-                ]
-            )
+        def above(value: Any) -> bool:
+            """All finite and ≥ τ; a value ≥ μ passes without τ."""
+            h = np.asarray(value, dtype=float)
             if not np.all(np.isfinite(h)):
                 return False
             lowest = float(np.min(h))
@@ -442,6 +437,10 @@ class ICBFFilter:
             if not tau:
                 tau.append(min(mu, max(0.0, float(np.min(values(x, backup))))))
             return lowest >= tau[0]
+
+        def predicted_safe(candidate: np.ndarray) -> bool:
+            x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
+            return above(values(x_next, candidate)) and above(values(x_next, backup))
 
         # u_next has passed the barrier guard's test at x already: only x⁺ is new
         if predicted_safe(u_next):
