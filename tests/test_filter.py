@@ -372,16 +372,19 @@ class _WallBarrier:
         )
 
 
-def _run_into_wall(lookahead: bool, steps: int = 60) -> tuple[np.ndarray, int]:
-    """ẋ = u in the plane, a law driving u to (1, 0) m/s toward the wall at x₀ = 1 from
-    x₀ = 0; returns the states and the number of guarded steps."""
+def _wall_filter(
+    barrier: Any = None, lookahead: bool = True, margin: float = 0.0, target: float = 1.0
+) -> sf.ICBFFilter:
+    """The filter for ẋ = u in the plane with a law driving u to (target, 0) m/s, the
+    input-set and barrier guards, and optionally the look-ahead guard with ``margin``;
+    the barrier defaults to ``_WallBarrier()``."""
 
     def law(x: np.ndarray, u: np.ndarray, f: Any = None) -> np.ndarray:
-        return 10.0 * (np.array([1.0, 0.0]) - u)
+        return 10.0 * (np.array([target, 0.0]) - u)
 
-    filt = sf.ICBFFilter(
+    return sf.ICBFFilter(
         lambda x, u: np.asarray(u, dtype=float),
-        _WallBarrier(),
+        _WallBarrier() if barrier is None else barrier,
         law,
         dt=0.1,
         gamma=1.0,
@@ -389,7 +392,16 @@ def _run_into_wall(lookahead: bool, steps: int = 60) -> tuple[np.ndarray, int]:
         input_set=sf.Ball(np.zeros(2), 2.0),
         barrier_guard=True,
         lookahead_guard=lookahead,
+        lookahead_margin=margin,
     )
+
+
+def _run_into_wall(
+    lookahead: bool, steps: int = 60, barrier: Any = None, margin: float = 0.0
+) -> tuple[np.ndarray, int]:
+    """Drive from x₀ = 0 toward the wall at x₀ = 1 (``_wall_filter``); returns the states
+    and the number of guarded steps."""
+    filt = _wall_filter(barrier, lookahead, margin)
     x, u, states, guarded = np.zeros(2), np.zeros(2), [], 0
     for _ in range(steps):
         u, res = filt.step(x, u)
@@ -471,35 +483,13 @@ class _TiltedWall(_WallBarrier):
         )
 
 
-def _drive_to_wall(barrier: Any, margin: float, steps: int = 60) -> np.ndarray:
-    """ẋ = u toward x₀ = 1 (the law drives u to (1, 0)) with the look-ahead guard."""
-    filt = sf.ICBFFilter(
-        lambda x, u: np.asarray(u, dtype=float),
-        barrier,
-        lambda x, u, f=None: 10.0 * (np.array([1.0, 0.0]) - u),
-        dt=0.1,
-        gamma=1.0,
-        mode="closed_form",
-        input_set=sf.Ball(np.zeros(2), 2.0),
-        barrier_guard=True,
-        lookahead_guard=True,
-        lookahead_margin=margin,
-    )
-    x, u, states = np.zeros(2), np.zeros(2), []
-    for _ in range(steps):
-        u, _ = filt.step(x, u)
-        x = x + 0.1 * u
-        states.append(x.copy())
-    return np.array(states)
-
-
 def test_lookahead_guard_keeps_the_backup_input_safe_at_the_predicted_state() -> None:
     """Where driving on raises h(x, u), a step can pass for its own input while u_b
     would fail at x⁺: the guard refuses it, so every visited state keeps
     h(x, u_b) ≥ 0 (x₀ ≤ 1) and the car is never parked where u_b fails; it still
     stops within about one step of the wall."""
     barrier = _TiltedWall()
-    states = _drive_to_wall(barrier, margin=0.0)
+    states, _ = _run_into_wall(True, barrier=barrier)
     assert all(barrier.values(x, np.zeros(2))[0] >= 0.0 for x in states)
     assert states[:, 0].max() <= 1.0 + 1e-12
     assert states[-1, 0] > 1.0 - 0.1 - 0.02
@@ -509,9 +499,12 @@ def test_lookahead_margin_keeps_the_predicted_state_that_far_inside() -> None:
     """With μ = 0.01 (half the wall's plateau δ = 0.02) every visited state keeps
     h ≥ μ; with μ = 0 the car goes further, to h < μ; a negative μ is refused."""
     barrier = _WallBarrier(k=10.0)
-    h = [barrier.values(x, np.zeros(2))[0] for x in _drive_to_wall(barrier, margin=0.01)]
+    h = [
+        barrier.values(x, np.zeros(2))[0]
+        for x in _run_into_wall(True, barrier=barrier, margin=0.01)[0]
+    ]
     assert min(h) >= 0.01 - 1e-12
-    h0 = [barrier.values(x, np.zeros(2))[0] for x in _drive_to_wall(barrier, margin=0.0)]
+    h0 = [barrier.values(x, np.zeros(2))[0] for x in _run_into_wall(True, barrier=barrier)[0]]
     assert min(h0) < 0.01
     with pytest.raises(ProblemError, match="lookahead_margin"):
         sf.ICBFFilter(
@@ -533,18 +526,7 @@ def test_lookahead_margin_is_relative_inside_the_band_so_the_car_can_leave_it() 
     barrier = _WallBarrier(k=10.0)
 
     def filt(target: float) -> sf.ICBFFilter:
-        return sf.ICBFFilter(
-            lambda x, u: np.asarray(u, dtype=float),
-            barrier,
-            lambda x, u, f=None: 10.0 * (np.array([target, 0.0]) - u),
-            dt=0.1,
-            gamma=1.0,
-            mode="closed_form",
-            input_set=sf.Ball(np.zeros(2), 2.0),
-            barrier_guard=True,
-            lookahead_guard=True,
-            lookahead_margin=0.01,
-        )
+        return _wall_filter(barrier, margin=0.01, target=target)
 
     x = np.array([0.9996, 0.0])
     assert barrier.values(x, np.zeros(2))[0] == pytest.approx(0.004)
