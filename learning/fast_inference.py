@@ -224,7 +224,14 @@ class NumpyPolicy:
         self.knee = float(module.saturation_knee)
         self.priority = tuple(getattr(module, "saturation_priority", ()))
         self.fraction = float(getattr(module, "saturation_priority_fraction", 0.8))
-        self.rest = tuple(i for i in range(module.input_dim) if i not in self.priority)
+        rest = [i for i in range(module.input_dim) if i not in self.priority]
+        # index arrays of the priority form, built once (``_priority`` runs every step)
+        self._keep, self._rest = np.asarray(self.priority, dtype=int), np.asarray(rest, dtype=int)
+        self._blocks = (
+            np.ix_(self._keep, self._keep),
+            np.ix_(self._rest, self._rest),
+            np.ix_(self._rest, self._keep),
+        )
         self._key: bytes | None = None
         self._last: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
 
@@ -263,7 +270,7 @@ class NumpyPolicy:
     def _priority(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``learning.networks.priority_saturation`` of z (m,) and its Jacobian (m, m)."""
         r = float(self.saturation)  # type: ignore[arg-type]
-        keep, rest = list(self.priority), list(self.rest)
+        keep, rest = self._keep, self._rest
         p, Sp, _ = _tanh_ball(z[keep], self.fraction * r)
         b = float(np.sqrt(r * r - p @ p))
         o, So, dodb = _tanh_ball(z[rest], b)
@@ -271,9 +278,8 @@ class NumpyPolicy:
         out = np.empty_like(z)
         out[keep], out[rest] = p, o
         S = np.zeros((z.size, z.size))
-        S[np.ix_(keep, keep)] = Sp
-        S[np.ix_(rest, rest)] = So
-        S[np.ix_(rest, keep)] = np.outer(dodb, db)
+        pp, oo, op = self._blocks
+        S[pp], S[oo], S[op] = Sp, So, np.outer(dodb, db)
         return out, S
 
     def __call__(self, x: np.ndarray) -> np.ndarray:

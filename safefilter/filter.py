@@ -440,7 +440,9 @@ class ICBFFilter:
 
         def predicted_safe(candidate: np.ndarray) -> bool:
             x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
-            return above(values(x_next, candidate)) and above(values(x_next, backup))
+            if not above(values(x_next, candidate)):
+                return False
+            return candidate is backup or above(values(x_next, backup))
 
         # u_next has passed the barrier guard's test at x already: only x⁺ is new
         if predicted_safe(u_next):

@@ -280,6 +280,17 @@ class DeadlockSupervisor:
             pts[:, 2:] = z
         return float(obs.clearance(pts).min())
 
+    SUBGOAL_REACHED = 0.05
+    """An escape ends early once the position is this close to its subgoal (m)."""
+
+    def _escape_over(self, left: int, p: np.ndarray, subgoal: np.ndarray) -> bool:
+        """The escape with ``left`` steps to go ends now: none left, or subgoal reached."""
+        return left == 0 or float(np.linalg.norm(p[:2] - subgoal[:2])) < self.SUBGOAL_REACHED
+
+    def _still(self, moved: float) -> bool:
+        """A step that moved the position less than ``stall_speed·Δt`` (m)."""
+        return moved < self.stall_speed * self.dt
+
     def _rotated(self, p: np.ndarray, angle: float, distance: float) -> np.ndarray:
         """p with its planar part moved ``distance`` along the goal direction rotated by
         ``angle`` (rad)."""
@@ -313,13 +324,11 @@ class DeadlockSupervisor:
                 return k / 1000.0 - 1.0
             if escape > 0:
                 escape -= 1
-                if escape == 0 or float(np.linalg.norm(p[:2] - subgoal[:2])) < 0.05:
+                if self._escape_over(escape, p, subgoal):
                     escape = 0
                     self.policy.set_goal(None)
             else:  # stalled again after the escape: this candidate leads back into it
-                still = (
-                    still + 1 if float(np.linalg.norm(p - last)) < self.stall_speed * self.dt else 0
-                )
+                still = still + 1 if self._still(float(np.linalg.norm(p - last))) else 0
                 if still >= self.patience:
                     break
             last = p
@@ -387,8 +396,7 @@ class DeadlockSupervisor:
         p = np.asarray(self.system.position(np.asarray(x, dtype=float)), dtype=float)
         if self._escape_left > 0:
             self._escape_left -= 1
-            reached = float(np.linalg.norm(p[:2] - self.policy.goal[:2])) < 0.05
-            if self._escape_left == 0 or reached:
+            if self._escape_over(self._escape_left, p, self.policy.goal):
                 self._escape_left = 0
                 self.policy.set_goal(None)
         u_next, res = self.filt.step(x, u)
@@ -405,7 +413,7 @@ class DeadlockSupervisor:
         dist = float(np.linalg.norm(p[: goal.size] - goal))
         idle_counts = self.escape_near_goal and self.goal_tolerance < dist < self.near_goal
         blocked = correcting or idle_counts
-        if self._escape_left == 0 and blocked and moved < self.stall_speed * self.dt:
+        if self._escape_left == 0 and blocked and self._still(moved):
             self._stalled += 1
         else:
             self._stalled = 0
