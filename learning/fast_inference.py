@@ -196,19 +196,29 @@ class NumpyDynamics:
         return self.mlp.value(self.features.raw(x, u))
 
 
-def _tanh_ball(z: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``y = c·tanh(s/c)·z/s`` (s = ‖z‖), ∂y/∂z and ∂y/∂c.
+def _soft_ball(
+    z: np.ndarray, c: float, knee: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``y = ψ(s)·z/s`` (s = ‖z‖; ``learning.networks.soft_knee_saturation`` of radius c),
+    ∂y/∂z and ∂y/∂c. ψ(s) = s up to a = knee·c, then a + w·tanh(τ), w = c − a,
+    τ = (s − a)/w.
 
-    ``∂y/∂z = g I + (g'/s) z zᵀ`` with g = ψ/s, ψ = c·tanh(s/c), g' = (ψ' s − ψ)/s²;
-    ``∂y/∂c = (tanh(s/c) − (s/c)(1 − tanh²(s/c))) z/s``.
+    ``∂y/∂z = g I + (g'/s) z zᵀ`` with g = ψ/s, g' = (ψ' s − ψ)/s²;
+    ``∂y/∂c = (knee + (1 − knee)·t − (1 − t²)(knee + (1 − knee)τ)) z/s``, t = tanh τ.
     """
     s = float(np.sqrt(z @ z + 1e-12))
-    t = np.tanh(s / c)
-    psi, dpsi = c * t, 1.0 - t * t
+    a = knee * c
+    if s <= a:
+        return z, np.eye(z.size), np.zeros(z.size)
+    w = c - a
+    tau = (s - a) / w
+    t = np.tanh(tau)
+    psi, dpsi = a + w * t, 1.0 - t * t
     g = psi / s
     dg = (dpsi * s - psi) / (s * s)
     jac = g * np.eye(z.size) + (dg / s) * np.outer(z, z)
-    return g * z, jac, (t - (s / c) * dpsi) * z / s
+    dpsi_dc = knee + (1.0 - knee) * t - dpsi * (knee + (1.0 - knee) * tau)
+    return g * z, jac, dpsi_dc * z / s
 
 
 class NumpyPolicy:
@@ -253,27 +263,16 @@ class NumpyPolicy:
         if self.priority:
             out, S = self._priority(raw)
             return out, S @ J
-        # π = g(s) z, s = ‖z‖, g = ψ(s)/s (learning.networks.soft_knee_saturation);
-        # ∂π/∂z = g I + g'(s) z zᵀ/s, g' = (ψ'(s) s − ψ(s))/s²
-        r = self.saturation
-        a = self.knee * r
-        s = float(np.sqrt(raw @ raw + 1e-12))
-        if s <= a:
-            return raw, J
-        t = np.tanh((s - a) / (r - a))
-        psi, dpsi = a + (r - a) * t, 1.0 - t * t
-        g = psi / s
-        dg = (dpsi * s - psi) / (s * s)
-        S = g * np.eye(raw.size) + (dg / s) * np.outer(raw, raw)
-        return g * raw, S @ J
+        out, S, _ = _soft_ball(raw, self.saturation, self.knee)
+        return out, S @ J
 
     def _priority(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``learning.networks.priority_saturation`` of z (m,) and its Jacobian (m, m)."""
         r = float(self.saturation)  # type: ignore[arg-type]
         keep, rest = self._keep, self._rest
-        p, Sp, _ = _tanh_ball(z[keep], self.fraction * r)
+        p, Sp, _ = _soft_ball(z[keep], self.fraction * r)
         b = float(np.sqrt(r * r - p @ p))
-        o, So, dodb = _tanh_ball(z[rest], b)
+        o, So, dodb = _soft_ball(z[rest], b)
         db = -(p @ Sp) / b  # ∂b/∂z_p (k,)
         out = np.empty_like(z)
         out[keep], out[rest] = p, o
