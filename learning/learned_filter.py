@@ -24,6 +24,7 @@ from safefilter.torch_models import TorchBarrier, TorchDynamics, TorchPolicy
 from solvers.exceptions import ProblemError
 
 from .checkpoints import LearnedRun
+from .training import BARRIER_MARGIN
 
 __all__ = [
     "BARRIERS",
@@ -170,10 +171,11 @@ def run_barrier(run: LearnedRun, barrier: str = "network") -> Any:
     raise ProblemError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
 
 
-LOOKAHEAD_MARGIN = 0.005
-"""μ of the neural h_θ's look-ahead guard (``ICBFFilter(lookahead_margin=...)``): a
-quarter of the margin h_θ is trained to keep on safe samples (``train_barrier``'s
-``margin`` 0.02), so the predicted state stays off the bottom of its wall."""
+LOOKAHEAD_MARGIN = 0.25 * BARRIER_MARGIN
+"""μ of the neural h_θ's look-ahead guard (``ICBFFilter(lookahead_margin=...)``, 0.005):
+a quarter of the margin h_θ is trained to keep on safe samples
+(``learning.training.BARRIER_MARGIN``), so the predicted state stays off the bottom of
+its wall."""
 
 
 def guard_options(system: Any, barrier: str = "network") -> dict[str, Any]:

@@ -201,6 +201,11 @@ def _fit(
     return log
 
 
+BARRIER_MARGIN = 0.02
+"""h_θ's classification margin δ (units of h): the hinge terms push h ≥ δ on safe and
+h ≤ −δ on unsafe samples (``train_barrier``)."""
+
+
 def _saturation_shape(settings: TrainSettings, priority: tuple[int, ...]) -> dict[str, Any]:
     """PolicyNet's saturation keywords: priority form (knee 0) or radial with the knee."""
     if settings.policy_saturation_priority and priority:
@@ -405,7 +410,7 @@ def train_barrier(
     seed: int = 0,
     device: torch.device | str | None = None,
     progress: bool = True,
-    margin: float = 0.02,
+    margin: float = BARRIER_MARGIN,
     shaping: Any = None,
 ) -> tuple[BarrierNet, TrainingLog]:
     """Fit h_θ to D_h (``states``, ``inputs``, ``safe``) with the ICBF loss.
