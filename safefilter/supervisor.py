@@ -20,14 +20,22 @@ nominal's goal to an escape subgoal for a while:
   is kept in 3-D). ``side`` picks the rotation:
 
   - ``"rollout"`` (default): every angle of ``rollout_angles`` (±45°, ±90°, ±135°,
-    180°) is tried in a closed-loop look-ahead on the filter's own model
-    (``filt.dynamics``: the true F for the oracle, F_θ for a learned filter;
-    RK4 at Δt): ``duration`` steps toward the candidate, then up to
-    ``rollout_follow`` steps toward the true goal, through the same filter. A
-    rollout that reaches the goal scores by its step count, any other by its final
-    distance to the goal; a rollout that stalls again after the escape stops there.
-    The best candidate wins. Cost: at most ``len(rollout_angles)·(duration +
-    rollout_follow)`` filter steps per escape;
+    180°) at every reach s of ``rollout_scales`` (1 and 2: subgoals
+    s·``subgoal_distance`` away, escapes of s·``duration`` steps) is tried in a
+    closed-loop look-ahead on the filter's own model (``filt.dynamics``: the true F
+    for the oracle, F_θ for a learned filter; RK4 at Δt): the escape's steps toward
+    the candidate, then up to ``rollout_follow`` steps toward the true goal, through
+    the same filter. A rollout that reaches the goal scores by its step count, any
+    other by its final distance to the goal; a rollout that stalls again after the
+    escape stops there. The best candidate wins. Cost: at most
+    ``Σ_s len(rollout_angles)·(s·duration + rollout_follow)`` filter steps per escape.
+    The far reach is for a car parked against an obstacle that lies between it and
+    the goal: a 0.4 m escape ends where the nominal drives straight back into the
+    same stall (the learned π_θ reverses toward the goal rather than turn), a 0.8 m
+    one passes the obstacle (measured on the vehicle benchmark's 100 starts,
+    ``safefilter benchmark vehicle --preset paper``: the learned closed-form filter
+    with the supervisor 84 → 98/100 with scales (1, 2) over (1,); 2 alone gave 95, and
+    79 for the oracle with the hand-written nominal, which the near reach serves);
   - ``"ccw"`` or ``"cw"`` always turn the same way by ``angle``, a roundabout rule;
     ``"away"`` turns away from the nearest obstacle (DESIGN's prototype: 135° for
     20 steps); ``"look-ahead"`` scores both sides by a straight-line look-ahead
@@ -40,8 +48,8 @@ nominal's goal to an escape subgoal for a while:
   (``python bench/supervisor_sides.py``). The fixed rules send the car back into
   the same dead end after the escape; the rollout sees that and picks a subgoal
   from which the goal is reached;
-- **resume**: after ``duration`` steps, or once the subgoal is reached, the true
-  goal is restored.
+- **resume**: after the escape's steps (``duration``, scaled by the chosen reach), or
+  once the subgoal is reached, the true goal is restored.
 
 The nominal policy either exposes its goal as a dataclass ``goal`` field
 (``VehicleGoToGoal``) or is steered by shifting its position input
@@ -63,13 +71,24 @@ from solvers.exceptions import ProblemError
 from .integrators import rk4_step
 from .systems.base import position_index
 
-__all__ = ["GoalSwitchingPolicy", "DeadlockSupervisor", "SupervisorInfo", "SIDES", "ROLLOUT_ANGLES"]
+__all__ = [
+    "GoalSwitchingPolicy",
+    "DeadlockSupervisor",
+    "SupervisorInfo",
+    "SIDES",
+    "ROLLOUT_ANGLES",
+    "ROLLOUT_SCALES",
+]
 
 SIDES = ("rollout", "ccw", "cw", "away", "look-ahead")
 """Rules for choosing the escape subgoal."""
 
 ROLLOUT_ANGLES = tuple(math.radians(a) for a in (45.0, 90.0, 135.0, 180.0, -45.0, -90.0, -135.0))
 """Default candidate rotations of the goal direction for ``side="rollout"`` (rad)."""
+
+ROLLOUT_SCALES = (1.0, 2.0)
+"""Default reaches of the rollout's candidates, in units of (``subgoal_distance``,
+``duration``)."""
 
 
 class GoalSwitchingPolicy:
@@ -187,7 +206,7 @@ class DeadlockSupervisor:
     angle : float
         Escape rotation of the goal direction (rad).
     duration : int
-        Steps spent on the escape subgoal.
+        Steps spent on the escape subgoal (at reach 1 of ``rollout_scales``).
     subgoal_distance : float
         Distance of the escape subgoal from the current position (m).
     v_tol : float
@@ -202,6 +221,10 @@ class DeadlockSupervisor:
         How the escape subgoal is chosen (see the module docstring).
     rollout_angles : sequence of float
         Candidate rotations of the goal direction for ``side="rollout"`` (rad).
+    rollout_scales : sequence of float
+        Reaches of the rollout's candidates: each angle is tried with a subgoal
+        s·``subgoal_distance`` away and an escape of round(s·``duration``) steps, for
+        every s here (``side="rollout"`` only).
     rollout_follow : int
         Steps toward the true goal after each candidate's escape in its rollout.
     goal_tolerance : float
@@ -226,6 +249,7 @@ class DeadlockSupervisor:
         clearance: float = 0.03,
         side: str = "rollout",
         rollout_angles: Sequence[float] = ROLLOUT_ANGLES,
+        rollout_scales: Sequence[float] = ROLLOUT_SCALES,
         rollout_follow: int = 30,
         goal_tolerance: float = 0.05,
     ) -> None:
@@ -254,6 +278,13 @@ class DeadlockSupervisor:
             raise ProblemError("rollout_angles must hold at least one angle (rad)")
         if not all(math.isfinite(a) for a in self.rollout_angles):
             raise ProblemError(f"rollout_angles must be finite (rad), got {self.rollout_angles}")
+        self.rollout_scales = tuple(float(s) for s in rollout_scales)
+        if side == "rollout" and not self.rollout_scales:
+            raise ProblemError("rollout_scales must hold at least one reach")
+        if not all(math.isfinite(s) and s > 0 for s in self.rollout_scales):
+            raise ProblemError(
+                f"rollout_scales must be finite and positive, got {self.rollout_scales}"
+            )
         if rollout_follow < 0:
             raise ProblemError(f"rollout_follow must be >= 0, got {rollout_follow}")
         self.rollout_follow = int(rollout_follow)
@@ -303,17 +334,21 @@ class DeadlockSupervisor:
         out[:2] = p[:2] + distance * np.array([d[0] * c - d[1] * s, d[0] * s + d[1] * c])
         return out
 
-    def _rollout_score(self, x: np.ndarray, u: np.ndarray, subgoal: np.ndarray) -> float:
-        """Closed-loop look-ahead on the filter's model: ``duration`` steps toward
-        ``subgoal``, then up to ``rollout_follow`` toward the goal. Lower is better:
-        ``k/1000 − 1`` when the goal is reached at step k, else the last distance to it."""
+    def _rollout_score(
+        self, x: np.ndarray, u: np.ndarray, subgoal: np.ndarray, duration: int | None = None
+    ) -> float:
+        """Closed-loop look-ahead on the filter's model: ``duration`` steps (default: the
+        supervisor's) toward ``subgoal``, then up to ``rollout_follow`` toward the goal.
+        Lower is better: ``k/1000 − 1`` when the goal is reached at step k, else the last
+        distance to it."""
         goal = np.asarray(self.policy.base_goal, dtype=float)
         model = self.filt.dynamics
         self.policy.set_goal(subgoal[: goal.size])
-        escape, still = self.duration, 0
+        escape = self.duration if duration is None else int(duration)
+        still = 0
         last = self.system.position(x)
         dist = math.inf
-        for k in range(self.duration + self.rollout_follow):
+        for k in range(escape + self.rollout_follow):
             u, _ = self.filt.step(x, u)
             x = rk4_step(model, x, u, self.dt)
             p = np.asarray(self.system.position(x), dtype=float)
@@ -334,14 +369,23 @@ class DeadlockSupervisor:
             last = p
         return dist
 
-    def _rollout_goal(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """The candidate subgoal whose rollout scores best (``side="rollout"``; ties go to
-        the first of ``rollout_angles``)."""
-        candidates = [self._rotated(p, a, self.subgoal_distance) for a in self.rollout_angles]
+    def _rollout_candidates(self, p: np.ndarray) -> list[tuple[np.ndarray, int]]:
+        """(subgoal, escape steps) for every reach of ``rollout_scales`` and angle of
+        ``rollout_angles``, in that order."""
+        return [
+            (self._rotated(p, a, s * self.subgoal_distance), max(1, round(s * self.duration)))
+            for s in self.rollout_scales
+            for a in self.rollout_angles
+        ]
+
+    def _rollout_goal(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, int]:
+        """The candidate (subgoal, escape steps) whose rollout scores best
+        (``side="rollout"``; ties go to the first of ``_rollout_candidates``)."""
+        candidates = self._rollout_candidates(p)
         try:
             scores = [
-                self._rollout_score(np.array(x, dtype=float), np.array(u, dtype=float), c)
-                for c in candidates
+                self._rollout_score(np.array(x, dtype=float), np.array(u, dtype=float), goal, steps)
+                for goal, steps in candidates
             ]
         finally:
             self.policy.set_goal(None)
@@ -419,11 +463,11 @@ class DeadlockSupervisor:
             self._stalled = 0
         if self._stalled >= self.patience:
             if self.side == "rollout":
-                subgoal = self._rollout_goal(x, u, p)
+                subgoal, steps = self._rollout_goal(x, u, p)
             else:
-                subgoal = self._escape_goal(p)
+                subgoal, steps = self._escape_goal(p), self.duration
             self.policy.set_goal(subgoal[: goal.size])
-            self._escape_left = self.duration
+            self._escape_left = steps
             self._stalled = 0
             self.escapes += 1
         info = SupervisorInfo(

@@ -146,7 +146,7 @@ def test_supervisor_improves_success_over_plain_filter_on_seeded_starts() -> Non
 
 
 def test_rollout_escape_picks_the_best_candidate_and_leaves_the_loop_untouched() -> None:
-    """The chosen subgoal scores no worse than any candidate (each rescored from
+    """The chosen (subgoal, steps) scores no worse than any candidate (each rescored from
     scratch), and choosing it restores the goal and leaves the filter's next step as
     it was: the rollouts run on copies of (x, u)."""
     veh, filt, policy, sup = _supervised(side="rollout")
@@ -155,16 +155,45 @@ def test_rollout_escape_picks_the_best_candidate_and_leaves_the_loop_untouched()
     p = veh.position(x)
     before = filt.step(x, u)[0]
     x_copy, u_copy = x.copy(), u.copy()
-    chosen = sup._rollout_goal(x, u, p)
+    chosen, steps = sup._rollout_goal(x, u, p)
     assert np.array_equal(x, x_copy) and np.array_equal(u, u_copy)
     assert np.allclose(policy.goal, policy.base_goal)
     assert np.allclose(filt.step(x, u)[0], before)
-    scores = [
-        sup._rollout_score(x.copy(), u.copy(), sup._rotated(p, a, sup.subgoal_distance))
-        for a in sup.rollout_angles
-    ]
-    assert sup._rollout_score(x.copy(), u.copy(), chosen) <= min(scores) + 1e-12
-    assert np.isclose(np.linalg.norm(chosen[:2] - p[:2]), sup.subgoal_distance)
+    scores = [sup._rollout_score(x.copy(), u.copy(), g, k) for g, k in sup._rollout_candidates(p)]
+    assert sup._rollout_score(x.copy(), u.copy(), chosen, steps) <= min(scores) + 1e-12
+    reach = np.linalg.norm(chosen[:2] - p[:2]) / sup.subgoal_distance
+    scales = sup.rollout_scales
+    assert any(np.isclose(reach, s) and steps == round(s * sup.duration) for s in scales)
+
+
+def test_rollout_candidates_cover_every_angle_at_every_reach() -> None:
+    """Each (reach s, angle a) gives a subgoal s·distance away along the goal direction
+    rotated by a, escaping for round(s·duration) steps."""
+    _, _, _, sup = _supervised(rollout_scales=(1.0, 2.0, 0.5), duration=20)
+    p = np.array([0.6, 0.8])
+    to_goal = -p / np.linalg.norm(p)
+    cands = sup._rollout_candidates(p)
+    assert len(cands) == 3 * len(sup.rollout_angles)
+    for i, (goal, steps) in enumerate(cands):
+        s = sup.rollout_scales[i // len(sup.rollout_angles)]
+        a = sup.rollout_angles[i % len(sup.rollout_angles)]
+        step = goal - p
+        assert np.isclose(np.linalg.norm(step), s * sup.subgoal_distance)
+        cross = to_goal[0] * step[1] - to_goal[1] * step[0]
+        assert np.isclose(step @ to_goal / np.linalg.norm(step), math.cos(a))
+        assert np.isclose(cross / np.linalg.norm(step), math.sin(a), atol=1e-9)
+        assert steps == round(s * 20)
+
+
+def test_an_escape_lasts_the_chosen_candidates_steps() -> None:
+    """A far candidate escapes for its own (longer) step count, not ``duration``."""
+    veh, _, policy, sup = _supervised(rollout_scales=(2.0,), duration=10, patience=1)
+    x = np.array([0.25, 0.72, -math.pi / 2])
+    sup(x, np.zeros(2))  # first call: no previous position, no stall yet
+    sup(x, np.zeros(2))  # still, the filter correcting → escape
+    assert sup.escapes == 1
+    assert sup._escape_left == 20
+    assert np.isclose(np.linalg.norm(policy.goal - x[:2]), 2.0 * sup.subgoal_distance)
 
 
 def test_bad_supervisor_settings_raise() -> None:
@@ -177,5 +206,8 @@ def test_bad_supervisor_settings_raise() -> None:
         DeadlockSupervisor(veh, filt, policy, dt=0.1, side="left")
     with pytest.raises(ProblemError, match="rollout_angles"):
         DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_angles=())
+    for scales in ((), (1.0, 0.0), (math.nan,)):
+        with pytest.raises(ProblemError, match="rollout_scales"):
+            DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_scales=scales)
     with pytest.raises(ProblemError, match="rollout_follow"):
         DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_follow=-1)

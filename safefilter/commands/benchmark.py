@@ -39,7 +39,7 @@ from ..benchmark import run_method, write_report
 from ..filter import ICBFFilter
 from ..integral_law import TrackingLaw
 from ..oracle import oracle_filter
-from ..supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from ..supervisor import ROLLOUT_SCALES, DeadlockSupervisor, GoalSwitchingPolicy
 from ..systems.registry import make_system
 
 __all__ = ["main", "ALL_METHODS", "build"]
@@ -84,7 +84,7 @@ def _load(run_dir: str) -> Any:
     return load_run(run_dir)
 
 
-SUPERVISOR_SETTINGS: dict[str, Any] = {"side": "rollout"}
+SUPERVISOR_SETTINGS: dict[str, Any] = {"side": "rollout", "rollout_scales": list(ROLLOUT_SCALES)}
 """The ``+sup`` rows' ``DeadlockSupervisor`` options (its defaults otherwise); part of
 the rows' record config, so records made under another supervisor are not reused."""
 
