@@ -335,12 +335,18 @@ class DeadlockSupervisor:
         return out
 
     def _rollout_score(
-        self, x: np.ndarray, u: np.ndarray, subgoal: np.ndarray, duration: int | None = None
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        subgoal: np.ndarray,
+        duration: int | None = None,
+        bound: float = math.inf,
     ) -> float:
         """Closed-loop look-ahead on the filter's model: ``duration`` steps (default: the
         supervisor's) toward ``subgoal``, then up to ``rollout_follow`` toward the goal.
         Lower is better: ``k/1000 − 1`` when the goal is reached at step k, else the last
-        distance to it."""
+        distance to it. A rollout that can no longer score below ``bound`` (once step
+        k's score ``k/1000 − 1`` is not below it) stops early and scores inf."""
         goal = np.asarray(self.policy.base_goal, dtype=float)
         model = self.filt.dynamics
         self.policy.set_goal(subgoal[: goal.size])
@@ -357,6 +363,8 @@ class DeadlockSupervisor:
                 return math.inf
             if dist < self.goal_tolerance:
                 return k / 1000.0 - 1.0
+            if k / 1000.0 - 1.0 >= bound:
+                return math.inf
             if escape > 0:
                 escape -= 1
                 if self._escape_over(escape, p, subgoal):
@@ -382,14 +390,18 @@ class DeadlockSupervisor:
         """The candidate (subgoal, escape steps) whose rollout scores best
         (``side="rollout"``; ties go to the first of ``_rollout_candidates``)."""
         candidates = self._rollout_candidates(p)
+        best, chosen = math.inf, 0
         try:
-            scores = [
-                self._rollout_score(np.array(x, dtype=float), np.array(u, dtype=float), goal, steps)
-                for goal, steps in candidates
-            ]
+            # a candidate that cannot beat the best score so far stops early (same choice)
+            for i, (goal, steps) in enumerate(candidates):
+                score = self._rollout_score(
+                    np.array(x, dtype=float), np.array(u, dtype=float), goal, steps, best
+                )
+                if score < best:
+                    best, chosen = score, i
         finally:
             self.policy.set_goal(None)
-        return candidates[int(np.argmin(scores))]
+        return candidates[chosen]
 
     def _escape_goal(self, p: np.ndarray) -> np.ndarray:
         """The escape subgoal: the goal direction rotated by ±``angle`` (``side`` picks the

@@ -166,6 +166,23 @@ def test_rollout_escape_picks_the_best_candidate_and_leaves_the_loop_untouched()
     assert any(np.isclose(reach, s) and steps == round(s * sup.duration) for s in scales)
 
 
+def test_a_rollout_that_cannot_beat_the_bound_stops_early() -> None:
+    """With a score of k/1000 − 1 already reached, a rollout still short of the goal
+    after step k stops (inf) after k + 1 filter steps instead of running on."""
+    veh, filt, _, sup = _supervised()
+    x = np.array([0.25, 0.72, -math.pi / 2])
+    goal, steps = sup._rollout_candidates(veh.position(x))[0]
+    calls = []
+    step = filt.step
+    filt.step = lambda *a: calls.append(1) or step(*a)
+    full = sup._rollout_score(x.copy(), np.zeros(2), goal, steps)
+    n_full = len(calls)
+    calls.clear()
+    cut = sup._rollout_score(x.copy(), np.zeros(2), goal, steps, bound=-1.0 + 3 / 1000)
+    assert full >= 0.0 and n_full > 4  # this candidate does not reach the goal
+    assert cut == math.inf and len(calls) == 4
+
+
 def test_rollout_candidates_cover_every_angle_at_every_reach() -> None:
     """Each (reach s, angle a) gives a subgoal s·distance away along the goal direction
     rotated by a, escaping for round(s·duration) steps."""
