@@ -43,8 +43,8 @@ nominal's goal to an escape subgoal for a while:
     choice per obstacle.
 
   Measured on the analytic vehicle, 100 seeded starts (``default_rng(1)``):
-  rollout 92, ccw 77, cw 72, away 69, look-ahead 67 (plain filter 37), at ~4×
-  the plain filter's controller time for the rollout, 1.0–1.2× for the others
+  rollout 92, ccw 77, cw 72, away 69, look-ahead 67 (plain filter 37), at 6.8×
+  the plain filter's controller time for the rollout, 0.9–1.0× for the others
   (``python bench/supervisor_sides.py``). The fixed rules send the car back into
   the same dead end after the escape; the rollout sees that and picks a subgoal
   from which the goal is reached;
