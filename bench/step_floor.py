@@ -9,12 +9,16 @@ true plant, then, on the recorded (x, u) sequence and in one process:
   per network) and times each kind of pass alone on the same inputs, so
   ``network floor = Σ count × time`` is what one step costs in network arithmetic
   even with no other Python;
+- with ``--c-probe``, compiles a plain C value pass (``cc -Ofast -march=native``,
+  called through ctypes, in a temporary folder) and times it on the same weights and
+  inputs: whether compiling the networks would buy the step budget back;
 - with ``--benchmark DIR`` (a ``safefilter benchmark vehicle`` output), reads NMPC's
   controller time per trajectory and the learned closed form's mean steps per
   trajectory from its records and prints the per-step budget that a 20× faster
   controller time per trajectory would need: ``t_NMPC / (20 · steps)``.
 
-Usage: ``python bench/step_floor.py RUN [--benchmark DIR] [--starts 20] [--repeats 5]``
+Usage: ``python bench/step_floor.py RUN [--benchmark DIR] [--c-probe] [--starts 20]
+[--repeats 5]``
 (RUN: a vehicle run folder such as ``runs/vehicle-paper``). Prints a Markdown table.
 Machines are shared and noisy: the shares and ratios are measured in one run.
 """
@@ -22,7 +26,11 @@ Machines are shared and noisy: the shares and ratios are measured in one run.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
+import shutil
+import subprocess
+import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -89,6 +97,66 @@ def _time_pass(mlp: Any, r: np.ndarray, kind: str, calls: int = 5000) -> float:
     return (time.perf_counter() - t0) / calls
 
 
+_C_PASS = r"""
+#include <math.h>
+/* y = W_L s(... s(W_1 x + b_1) ...) + b_L with s = tanh or relu; dims[0..L] */
+void mlp_value(int L, const int *dims, const double *const *W, const double *const *b,
+               int relu, const double *x, double *y, double *buf1, double *buf2) {
+  const double *a = x;
+  double *out = buf1;
+  for (int l = 0; l < L; l++) {
+    int n = dims[l], m = dims[l + 1];
+    double *o = (l == L - 1) ? y : out;
+    for (int i = 0; i < m; i++) {
+      const double *row = W[l] + (long)i * n;
+      double s = b[l][i];
+      for (int j = 0; j < n; j++) s += row[j] * a[j];
+      o[i] = (l == L - 1) ? s : (relu ? (s > 0.0 ? s : 0.0) : tanh(s));
+    }
+    a = o;
+    out = (out == buf1) ? buf2 : buf1;
+  }
+}
+"""
+
+
+def _c_value_pass(mlp: Any, r: np.ndarray, folder: Path, calls: int = 5000) -> tuple[float, float]:
+    """(seconds per C value pass through ctypes, max |C − numpy|) for one network."""
+    lib = folder / "mlp_value.so"
+    if not lib.exists():
+        (folder / "mlp_value.c").write_text(_C_PASS)
+        cmd = ["cc", "-Ofast", "-march=native", "-shared", "-fPIC", "mlp_value.c", "-o", lib.name]
+        subprocess.run(cmd + ["-lm"], cwd=folder, check=True)
+    fn = ctypes.CDLL(str(lib)).mlp_value
+    ptr = ctypes.POINTER(ctypes.c_double)
+    weights = [np.ascontiguousarray(w) for w in mlp.weights]
+    biases = [np.ascontiguousarray(b) for b in mlp.biases]
+    n = len(weights)
+    dims = [weights[0].shape[1]] + [w.shape[0] for w in weights]
+    width = max(dims)
+    y, buf1, buf2 = np.zeros(dims[-1]), np.zeros(width), np.zeros(width)
+    r = np.ascontiguousarray(r, dtype=float)
+    args = (
+        n,
+        (ctypes.c_int * (n + 1))(*dims),
+        (ptr * n)(*[w.ctypes.data_as(ptr) for w in weights]),
+        (ptr * n)(*[b.ctypes.data_as(ptr) for b in biases]),
+        1 if mlp.activation == "relu" else 0,
+        r.ctypes.data_as(ptr),
+        y.ctypes.data_as(ptr),
+        buf1.ctypes.data_as(ptr),
+        buf2.ctypes.data_as(ptr),
+    )
+    fn(*args)
+    error = float(np.max(np.abs(y - mlp.value(r))))
+    for _ in range(100):
+        fn(*args)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn(*args)
+    return (time.perf_counter() - t0) / calls, error
+
+
 def _budget(benchmark: Path) -> tuple[float, float]:
     """(NMPC's mean controller time per trajectory (s), learned-cf's mean steps)."""
 
@@ -107,6 +175,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("--benchmark", type=Path, default=None)
+    ap.add_argument("--c-probe", action="store_true", help="time a compiled C value pass too")
     ap.add_argument("--starts", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
@@ -138,6 +207,17 @@ def main() -> int:
         f"\nfilter step: {step * 1e6:.0f} µs; network passes alone: {floor * 1e6:.0f} µs "
         f"({floor / step:.0%} of the step)"
     )
+    if args.c_probe:
+        if shutil.which("cc") is None:
+            raise SystemExit("--c-probe needs a C compiler on PATH (cc)")
+        with tempfile.TemporaryDirectory() as tmp:
+            for key, (mlp, r) in inputs.items():
+                t_c, err = _c_value_pass(mlp, r, Path(tmp))
+                t_np = _time_pass(mlp, r, "value")
+                print(
+                    f"{names.get(key, '?')} value pass: C {t_c * 1e6:.1f} µs, numpy "
+                    f"{t_np * 1e6:.1f} µs (max difference {err:.1e})"
+                )
     if args.benchmark is not None:
         t_nmpc, steps = _budget(args.benchmark)
         budget = t_nmpc / (20.0 * steps)
