@@ -182,6 +182,8 @@ class SupervisorInfo:
     escaping: bool
     stalled_steps: int
     escapes: int
+    searching: bool = False
+    """A spread-out rollout search (``rollouts_per_call``) is still choosing the escape."""
 
     @property
     def fallback(self) -> bool:
@@ -227,6 +229,17 @@ class DeadlockSupervisor:
         every s here (``side="rollout"`` only).
     rollout_follow : int
         Steps toward the true goal after each candidate's escape in its rollout.
+    rollouts_per_call : int or None
+        Candidate rollouts run per call (``side="rollout"``). None (default) runs them
+        all in the call that detects the stall: one latency spike of up to
+        ``Σ_s len(rollout_angles)·(s·duration + rollout_follow)`` filter steps. k ≥ 1
+        spreads the search over the next calls, k rollouts each (at most
+        k·(max_s s·duration + rollout_follow) filter steps per call), from the state at
+        detection, while the filter keeps holding the stalled state; the escape starts
+        when the search ends, and the search is dropped if the state moves on.
+        Measured on the learned vehicle, the benchmark's 100 starts (``python
+        bench/supervisor_latency.py runs/vehicle-paper``): None 98/100 with the slowest
+        call 611 ms; 2: 94/100, 94 ms; 1: 87/100, 64 ms (the delayed escapes time out).
     goal_tolerance : float
         Distance to the goal that counts as reached in a rollout (m).
     """
@@ -252,6 +265,7 @@ class DeadlockSupervisor:
         rollout_scales: Sequence[float] = ROLLOUT_SCALES,
         rollout_follow: int = 30,
         goal_tolerance: float = 0.05,
+        rollouts_per_call: int | None = None,
     ) -> None:
         if patience < 1 or duration < 1:
             raise ProblemError(f"patience and duration must be >= 1, got {patience}, {duration}")
@@ -289,6 +303,9 @@ class DeadlockSupervisor:
             raise ProblemError(f"rollout_follow must be >= 0, got {rollout_follow}")
         self.rollout_follow = int(rollout_follow)
         self.goal_tolerance = float(goal_tolerance)
+        if rollouts_per_call is not None and rollouts_per_call < 1:
+            raise ProblemError(f"rollouts_per_call must be None or >= 1, got {rollouts_per_call}")
+        self.rollouts_per_call = None if rollouts_per_call is None else int(rollouts_per_call)
         self.reset()
 
     def reset(self) -> None:
@@ -298,6 +315,7 @@ class DeadlockSupervisor:
         self._stalled = 0
         self._escape_left = 0
         self._sides: dict[int, float] = {}
+        self._search: _RolloutSearch | None = None
         self.escapes = 0
 
     def _segment_clearance(self, a: np.ndarray, b: np.ndarray, z: np.ndarray) -> float:
@@ -389,19 +407,31 @@ class DeadlockSupervisor:
     def _rollout_goal(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, int]:
         """The candidate (subgoal, escape steps) whose rollout scores best
         (``side="rollout"``; ties go to the first of ``_rollout_candidates``)."""
-        candidates = self._rollout_candidates(p)
-        best, chosen = math.inf, 0
+        search = _RolloutSearch(x, u, self._rollout_candidates(p))
+        self._advance(search, len(search.candidates))
+        return search.result
+
+    def _advance(self, search: _RolloutSearch, count: int) -> bool:
+        """Roll out the search's next ``count`` candidates; True once all are scored.
+        A candidate that cannot beat the best score so far stops early (same choice)."""
         try:
-            # a candidate that cannot beat the best score so far stops early (same choice)
-            for i, (goal, steps) in enumerate(candidates):
+            for _ in range(count):
+                if search.done:
+                    break
+                goal, steps = search.candidates[search.next]
                 score = self._rollout_score(
-                    np.array(x, dtype=float), np.array(u, dtype=float), goal, steps, best
+                    np.array(search.x, dtype=float),
+                    np.array(search.u, dtype=float),
+                    goal,
+                    steps,
+                    search.best,
                 )
-                if score < best:
-                    best, chosen = score, i
+                if score < search.best:
+                    search.best, search.chosen = score, search.next
+                search.next += 1
         finally:
             self.policy.set_goal(None)
-        return candidates[chosen]
+        return search.done
 
     def _escape_goal(self, p: np.ndarray) -> np.ndarray:
         """The escape subgoal: the goal direction rotated by ±``angle`` (``side`` picks the
@@ -469,26 +499,67 @@ class DeadlockSupervisor:
         dist = float(np.linalg.norm(p[: goal.size] - goal))
         idle_counts = self.escape_near_goal and self.goal_tolerance < dist < self.near_goal
         blocked = correcting or idle_counts
-        if self._escape_left == 0 and blocked and self._still(moved):
+        stalled = blocked and self._still(moved)
+        if self._search is not None:  # a spread-out search from an earlier call
+            if not stalled:  # the state moved on: the search's start is stale
+                self._search = None
+            elif self._advance(self._search, self.rollouts_per_call or 1):
+                self._start_escape(*self._search.result, goal.size)
+                self._search = None
+        elif self._escape_left == 0 and stalled:
             self._stalled += 1
         else:
             self._stalled = 0
-        if self._stalled >= self.patience:
-            if self.side == "rollout":
-                subgoal, steps = self._rollout_goal(x, u, p)
-            else:
-                subgoal, steps = self._escape_goal(p), self.duration
-            self.policy.set_goal(subgoal[: goal.size])
-            self._escape_left = steps
+        if self._search is None and self._stalled >= self.patience:
             self._stalled = 0
-            self.escapes += 1
+            if self.side != "rollout":
+                self._start_escape(self._escape_goal(p), self.duration, goal.size)
+            else:
+                search = _RolloutSearch(x, u, self._rollout_candidates(p))
+                count = self.rollouts_per_call or len(search.candidates)
+                if self._advance(search, count):
+                    self._start_escape(*search.result, goal.size)
+                else:
+                    self._search = search
         info = SupervisorInfo(
             status=str(res.status),
             filter_result=res,
             escaping=self._escape_left > 0,
             stalled_steps=self._stalled,
             escapes=self.escapes,
+            searching=self._search is not None,
         )
         return u_next, info
 
+    def _start_escape(self, subgoal: np.ndarray, steps: int, size: int) -> None:
+        """Steer to ``subgoal`` for ``steps`` steps."""
+        self.policy.set_goal(subgoal[:size])
+        self._escape_left = steps
+        self.escapes += 1
+
     step = __call__
+
+
+@dataclass
+class _RolloutSearch:
+    """A rollout search in progress: the stalled (x, u), the candidates (subgoal, escape
+    steps), the next one to roll out and the best so far."""
+
+    x: np.ndarray
+    u: np.ndarray
+    candidates: list[tuple[np.ndarray, int]]
+    next: int = 0
+    best: float = math.inf
+    chosen: int = 0
+
+    def __post_init__(self) -> None:
+        self.x = np.array(self.x, dtype=float)
+        self.u = np.array(self.u, dtype=float)
+
+    @property
+    def done(self) -> bool:
+        return self.next >= len(self.candidates)
+
+    @property
+    def result(self) -> tuple[np.ndarray, int]:
+        return self.candidates[self.chosen]

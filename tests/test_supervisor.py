@@ -213,6 +213,43 @@ def test_an_escape_lasts_the_chosen_candidates_steps() -> None:
     assert np.isclose(np.linalg.norm(policy.goal - x[:2]), 2.0 * sup.subgoal_distance)
 
 
+def test_a_spread_out_search_picks_the_all_at_once_choice_in_bounded_calls() -> None:
+    """With rollouts_per_call = 2 at a fixed stalled (x, u) the search takes
+    ⌈14 / 2⌉ = 7 calls, never runs more than 2 rollouts' steps per call, and ends on
+    the same escape as the one-call search."""
+    veh, filt, policy, sup = _supervised(rollouts_per_call=2, patience=1)
+    x = np.array([0.25, 0.72, -math.pi / 2])  # in front of the obstacle at (0.25, 0.55)
+    u = np.zeros(2)
+    expected, steps = sup._rollout_goal(x, u, veh.position(x))
+    longest = max(k for _, k in sup._rollout_candidates(veh.position(x))) + sup.rollout_follow
+    calls = []
+    step = filt.step
+    filt.step = lambda *a: calls.append(1) or step(*a)
+    sup(x, u)  # first call: no previous position yet
+    searching = []
+    for _ in range(8):
+        calls.clear()
+        _, info = sup(x, u)
+        assert len(calls) <= 1 + 2 * longest
+        searching.append(info.searching)
+        if sup.escapes:
+            break
+    assert searching == [True] * 6 + [False] and sup.escapes == 1
+    assert np.allclose(policy.goal, expected[:2]) and sup._escape_left == steps
+
+
+def test_a_spread_out_search_is_dropped_when_the_state_moves_on() -> None:
+    veh, _, policy, sup = _supervised(rollouts_per_call=1, patience=1)
+    x = np.array([0.25, 0.72, -math.pi / 2])
+    sup(x, np.zeros(2))
+    _, info = sup(x, np.zeros(2))
+    assert info.searching
+    moved = x + np.array([0.1, 0.0, 0.0])  # 0.1 m in one step: not stalled
+    _, info = sup(moved, np.zeros(2))
+    assert not info.searching and sup.escapes == 0
+    assert np.allclose(policy.goal, policy.base_goal)
+
+
 def test_bad_supervisor_settings_raise() -> None:
     veh, filt, policy, _ = _supervised()
     with pytest.raises(ProblemError, match="patience"):
@@ -223,6 +260,8 @@ def test_bad_supervisor_settings_raise() -> None:
         DeadlockSupervisor(veh, filt, policy, dt=0.1, side="left")
     with pytest.raises(ProblemError, match="rollout_angles"):
         DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_angles=())
+    with pytest.raises(ProblemError, match="rollouts_per_call"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollouts_per_call=0)
     for scales in ((), (1.0, 0.0), (math.nan,)):
         with pytest.raises(ProblemError, match="rollout_scales"):
             DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_scales=scales)
