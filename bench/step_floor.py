@@ -122,6 +122,8 @@ void mlp_value(int L, const int *dims, const double *const *W, const double *con
 
 def _c_value_pass(mlp: Any, r: np.ndarray, folder: Path, calls: int = 5000) -> tuple[float, float]:
     """(seconds per C value pass through ctypes, max |C − numpy|) for one network."""
+    if mlp.activation not in ("tanh", "relu"):
+        raise SystemExit(f"--c-probe supports tanh and relu networks, not {mlp.activation}")
     lib = folder / "mlp_value.so"
     if not lib.exists():
         (folder / "mlp_value.c").write_text(_C_PASS)
@@ -158,12 +160,16 @@ def _c_value_pass(mlp: Any, r: np.ndarray, folder: Path, calls: int = 5000) -> t
 
 
 def _budget(benchmark: Path) -> tuple[float, float]:
-    """(NMPC's mean controller time per trajectory (s), learned-cf's mean steps)."""
+    """(NMPC's mean controller time per trajectory (s), learned-cf's mean steps) over
+    the starts of the benchmark's report (``summary.json``)."""
+    summary = json.loads((benchmark / "summary.json").read_text())
+    starts = int(next(r["starts"] for r in summary if r["method"] == "nmpc"))
 
     def records(method: str) -> list[dict]:
-        files = sorted((benchmark / method).glob("start_*.json"))
-        if not files:
-            raise SystemExit(f"{benchmark / method}: no records")
+        files = [benchmark / method / f"start_{i:04d}.json" for i in range(starts)]
+        missing = [f for f in files if not f.exists()]
+        if missing:
+            raise SystemExit(f"{benchmark / method}: {len(missing)} of {starts} records missing")
         return [json.loads(f.read_text()) for f in files]
 
     t_nmpc = float(np.mean([r["controller_time"] for r in records("nmpc")]))
@@ -218,7 +224,7 @@ def main() -> int:
                     f"{names.get(key, '?')} value pass: C {t_c * 1e6:.1f} µs, numpy "
                     f"{t_np * 1e6:.1f} µs (max difference {err:.1e})"
                 )
-    if args.benchmark is not None:
+    if args.benchmark is not None and floor > 0.0:
         t_nmpc, steps = _budget(args.benchmark)
         budget = t_nmpc / (20.0 * steps)
         print(

@@ -55,6 +55,7 @@ def measure(run: Any, starts: np.ndarray, per_call: int | None) -> dict:
     system = run.system
     times: list[np.ndarray] = []
     success = 0
+    sup(starts[0], np.zeros(system.input_dim))  # warm-up: the filter's one-time binding
     for x0 in tqdm(starts, desc=f"rollouts_per_call={per_call}", leave=False):
         sup.reset()
         traj = sf.simulate(system, sup, x0, horizon=10.0, dt=run.dt)

@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -225,21 +226,23 @@ class DeadlockSupervisor:
         Candidate rotations of the goal direction for ``side="rollout"`` (rad).
     rollout_scales : sequence of float
         Reaches of the rollout's candidates: each angle is tried with a subgoal
-        s·``subgoal_distance`` away and an escape of round(s·``duration``) steps, for
-        every s here (``side="rollout"`` only).
+        s·``subgoal_distance`` away and an escape of max(1, round(s·``duration``))
+        steps, for every s here (``side="rollout"`` only; ignored otherwise).
     rollout_follow : int
         Steps toward the true goal after each candidate's escape in its rollout.
     rollouts_per_call : int or None
-        Candidate rollouts run per call (``side="rollout"``). None (default) runs them
-        all in the call that detects the stall: one latency spike of up to
-        ``Σ_s len(rollout_angles)·(s·duration + rollout_follow)`` filter steps. k ≥ 1
-        spreads the search over the next calls, k rollouts each (at most
-        k·(max_s s·duration + rollout_follow) filter steps per call), from the state at
-        detection, while the filter keeps holding the stalled state; the escape starts
-        when the search ends, and the search is dropped if the state moves on.
+        Candidate rollouts run per call (``side="rollout"`` only; ignored otherwise).
+        None (default) runs them all in the call that detects the stall: one latency
+        spike of up to ``Σ_s len(rollout_angles)·(s·duration + rollout_follow)`` filter
+        steps. k ≥ 1 runs the first k in the detecting call and k in each call after
+        it (at most 1 + k·(max_s s·duration + rollout_follow) filter steps per call),
+        all from the (x, u) at detection, while the filter keeps holding the stalled
+        state; the escape starts when the search ends. The search is dropped when the
+        filter stops holding the state back or the position drifts more than
+        ``patience·stall_speed·Δt`` from where it started.
         Measured on the learned vehicle, the benchmark's 100 starts (``python
         bench/supervisor_latency.py runs/vehicle-paper``): None 98/100 with the slowest
-        call 611 ms; 2: 94/100, 94 ms; 1: 87/100, 64 ms (the delayed escapes time out).
+        call 461 ms; 2: 95/100, 109 ms; 1: 88/100, 66 ms (the delayed escapes time out).
     goal_tolerance : float
         Distance to the goal that counts as reached in a rollout (m).
     """
@@ -292,7 +295,10 @@ class DeadlockSupervisor:
             raise ProblemError("rollout_angles must hold at least one angle (rad)")
         if not all(math.isfinite(a) for a in self.rollout_angles):
             raise ProblemError(f"rollout_angles must be finite (rad), got {self.rollout_angles}")
-        self.rollout_scales = tuple(float(s) for s in rollout_scales)
+        try:
+            self.rollout_scales = tuple(float(s) for s in rollout_scales)
+        except (TypeError, ValueError) as err:
+            raise ProblemError(f"rollout_scales must be numbers, got {rollout_scales!r}") from err
         if side == "rollout" and not self.rollout_scales:
             raise ProblemError("rollout_scales must hold at least one reach")
         if not all(math.isfinite(s) and s > 0 for s in self.rollout_scales):
@@ -303,9 +309,22 @@ class DeadlockSupervisor:
             raise ProblemError(f"rollout_follow must be >= 0, got {rollout_follow}")
         self.rollout_follow = int(rollout_follow)
         self.goal_tolerance = float(goal_tolerance)
-        if rollouts_per_call is not None and rollouts_per_call < 1:
-            raise ProblemError(f"rollouts_per_call must be None or >= 1, got {rollouts_per_call}")
+        if rollouts_per_call is not None and (
+            isinstance(rollouts_per_call, bool)
+            or not isinstance(rollouts_per_call, numbers.Integral)
+            or rollouts_per_call < 1
+        ):
+            raise ProblemError(
+                f"rollouts_per_call must be None or an integer >= 1, got {rollouts_per_call!r}"
+            )
         self.rollouts_per_call = None if rollouts_per_call is None else int(rollouts_per_call)
+        longest = max((round(s * self.duration) for s in self.rollout_scales), default=0)
+        if side == "rollout" and longest + self.rollout_follow >= 1000:
+            raise ProblemError(
+                "a rollout must be shorter than 1000 steps (its score counts steps as "
+                f"k/1000): max round(s·duration) + rollout_follow = "
+                f"{longest + self.rollout_follow}"
+            )
         self.reset()
 
     def reset(self) -> None:
@@ -363,8 +382,10 @@ class DeadlockSupervisor:
         """Closed-loop look-ahead on the filter's model: ``duration`` steps (default: the
         supervisor's) toward ``subgoal``, then up to ``rollout_follow`` toward the goal.
         Lower is better: ``k/1000 − 1`` when the goal is reached at step k, else the last
-        distance to it. A rollout that can no longer score below ``bound`` (once step
-        k's score ``k/1000 − 1`` is not below it) stops early and scores inf."""
+        distance to it (≥ 0; rollouts are shorter than 1000 steps, so every reaching
+        score is negative). Given a reaching score ``bound`` < 0 to beat, a rollout
+        stops and scores inf as soon as it can no longer beat it: not at the goal after
+        step k with ``(k + 1)/1000 − 1 ≥ bound``."""
         goal = np.asarray(self.policy.base_goal, dtype=float)
         model = self.filt.dynamics
         self.policy.set_goal(subgoal[: goal.size])
@@ -381,7 +402,7 @@ class DeadlockSupervisor:
                 return math.inf
             if dist < self.goal_tolerance:
                 return k / 1000.0 - 1.0
-            if k / 1000.0 - 1.0 >= bound:
+            if bound < 0.0 and (k + 1) / 1000.0 - 1.0 >= bound:
                 return math.inf
             if escape > 0:
                 escape -= 1
@@ -407,9 +428,13 @@ class DeadlockSupervisor:
     def _rollout_goal(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, int]:
         """The candidate (subgoal, escape steps) whose rollout scores best
         (``side="rollout"``; ties go to the first of ``_rollout_candidates``)."""
-        search = _RolloutSearch(x, u, self._rollout_candidates(p))
+        search = self._begin_search(x, u, p)
         self._advance(search, len(search.candidates))
         return search.result
+
+    def _begin_search(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> _RolloutSearch:
+        """A rollout search over every candidate, from copies of the stalled (x, u)."""
+        return _RolloutSearch(x, u, p, self._rollout_candidates(p))
 
     def _advance(self, search: _RolloutSearch, count: int) -> bool:
         """Roll out the search's next ``count`` candidates; True once all are scored.
@@ -418,7 +443,7 @@ class DeadlockSupervisor:
             for _ in range(count):
                 if search.done:
                     break
-                goal, steps = search.candidates[search.next]
+                goal, steps = search.candidates[search.index]
                 score = self._rollout_score(
                     np.array(search.x, dtype=float),
                     np.array(search.u, dtype=float),
@@ -427,8 +452,8 @@ class DeadlockSupervisor:
                     search.best,
                 )
                 if score < search.best:
-                    search.best, search.chosen = score, search.next
-                search.next += 1
+                    search.best, search.chosen = score, search.index
+                search.index += 1
         finally:
             self.policy.set_goal(None)
         return search.done
@@ -501,8 +526,9 @@ class DeadlockSupervisor:
         blocked = correcting or idle_counts
         stalled = blocked and self._still(moved)
         if self._search is not None:  # a spread-out search from an earlier call
-            if not stalled:  # the state moved on: the search's start is stale
-                self._search = None
+            drift = float(np.linalg.norm(p - self._search.p))
+            if not blocked or drift > self.patience * self.stall_speed * self.dt:
+                self._search = None  # the state moved on: the search's start is stale
             elif self._advance(self._search, self.rollouts_per_call or 1):
                 self._start_escape(*self._search.result, goal.size)
                 self._search = None
@@ -511,16 +537,16 @@ class DeadlockSupervisor:
         else:
             self._stalled = 0
         if self._search is None and self._stalled >= self.patience:
-            self._stalled = 0
             if self.side != "rollout":
                 self._start_escape(self._escape_goal(p), self.duration, goal.size)
             else:
-                search = _RolloutSearch(x, u, self._rollout_candidates(p))
+                search = self._begin_search(x, u, p)
                 count = self.rollouts_per_call or len(search.candidates)
                 if self._advance(search, count):
                     self._start_escape(*search.result, goal.size)
                 else:
                     self._search = search
+            self._stalled = 0
         info = SupervisorInfo(
             status=str(res.status),
             filter_result=res,
@@ -542,23 +568,26 @@ class DeadlockSupervisor:
 
 @dataclass
 class _RolloutSearch:
-    """A rollout search in progress: the stalled (x, u), the candidates (subgoal, escape
-    steps), the next one to roll out and the best so far."""
+    """A rollout search in progress: the stalled (x, u) and position p (copies), the
+    candidates (subgoal, escape steps), the index of the next one to roll out, and the
+    best score so far with its candidate's index."""
 
     x: np.ndarray
     u: np.ndarray
+    p: np.ndarray
     candidates: list[tuple[np.ndarray, int]]
-    next: int = 0
+    index: int = 0
     best: float = math.inf
     chosen: int = 0
 
     def __post_init__(self) -> None:
         self.x = np.array(self.x, dtype=float)
         self.u = np.array(self.u, dtype=float)
+        self.p = np.array(self.p, dtype=float)
 
     @property
     def done(self) -> bool:
-        return self.next >= len(self.candidates)
+        return self.index >= len(self.candidates)
 
     @property
     def result(self) -> tuple[np.ndarray, int]:

@@ -166,21 +166,52 @@ def test_rollout_escape_picks_the_best_candidate_and_leaves_the_loop_untouched()
     assert any(np.isclose(reach, s) and steps == round(s * sup.duration) for s in scales)
 
 
+def _counting(filt):
+    """Wrap ``filt.step`` to count its calls; returns the list that grows per call."""
+    calls: list[int] = []
+    step = filt.step
+    filt.step = lambda *a: calls.append(1) or step(*a)
+    return calls
+
+
 def test_a_rollout_that_cannot_beat_the_bound_stops_early() -> None:
-    """With a score of k/1000 − 1 already reached, a rollout still short of the goal
-    after step k stops (inf) after k + 1 filter steps instead of running on."""
+    """Against a reaching score k/1000 − 1 a rollout still short of the goal stops
+    after k filter steps (inf); against a distance (≥ 0) it runs on and scores as
+    without a bound."""
     veh, filt, _, sup = _supervised()
     x = np.array([0.25, 0.72, -math.pi / 2])
     goal, steps = sup._rollout_candidates(veh.position(x))[0]
-    calls = []
-    step = filt.step
-    filt.step = lambda *a: calls.append(1) or step(*a)
+    calls = _counting(filt)
     full = sup._rollout_score(x.copy(), np.zeros(2), goal, steps)
     n_full = len(calls)
     calls.clear()
     cut = sup._rollout_score(x.copy(), np.zeros(2), goal, steps, bound=-1.0 + 3 / 1000)
-    assert full >= 0.0 and n_full > 4  # this candidate does not reach the goal
-    assert cut == math.inf and len(calls) == 4
+    assert full >= 0.0 and n_full > 3  # this candidate does not reach the goal
+    assert cut == math.inf and len(calls) == 3
+    calls.clear()
+    assert sup._rollout_score(x.copy(), np.zeros(2), goal, steps, bound=0.9 * full) == full
+    assert len(calls) == n_full
+
+
+def _unbounded_choice(sup, x, u):
+    """(subgoal, steps) by scoring every candidate in full and taking the first best."""
+    cands = sup._rollout_candidates(sup.system.position(x))
+    scores = [sup._rollout_score(x.copy(), u.copy(), g, k) for g, k in cands]
+    sup.policy.set_goal(None)
+    return cands[int(np.argmin(scores))]
+
+
+@pytest.mark.parametrize(
+    "x",
+    [[0.25, 0.72, -math.pi / 2], [0.4, 0.55, math.pi], [0.62, 0.4, -2.5], [0.7, 0.7, 0.8]],
+)
+def test_the_bounded_search_chooses_the_unbounded_argmin(x) -> None:
+    """Early-stopped rollouts never change the choice, ties included (first wins)."""
+    _, _, _, sup = _supervised()
+    x, u = np.array(x), np.zeros(2)
+    goal, steps = sup._rollout_goal(x, u, sup.system.position(x))
+    want_goal, want_steps = _unbounded_choice(sup, x, u)
+    assert np.array_equal(goal, want_goal) and steps == want_steps
 
 
 def test_rollout_candidates_cover_every_angle_at_every_reach() -> None:
@@ -213,23 +244,22 @@ def test_an_escape_lasts_the_chosen_candidates_steps() -> None:
     assert np.isclose(np.linalg.norm(policy.goal - x[:2]), 2.0 * sup.subgoal_distance)
 
 
-def test_a_spread_out_search_picks_the_all_at_once_choice_in_bounded_calls() -> None:
-    """With rollouts_per_call = 2 at a fixed stalled (x, u) the search takes
-    ⌈14 / 2⌉ = 7 calls, never runs more than 2 rollouts' steps per call, and ends on
-    the same escape as the one-call search."""
+def test_a_spread_out_search_picks_the_start_states_choice_in_bounded_calls() -> None:
+    """With rollouts_per_call = 2 the 14 candidates take ⌈14 / 2⌉ = 7 calls, none
+    running more than 1 + 2 rollouts' filter steps, and the escape is the one chosen
+    from the (x, u) at detection — though the state creeps (within the stall
+    threshold) meanwhile."""
     veh, filt, policy, sup = _supervised(rollouts_per_call=2, patience=1)
     x = np.array([0.25, 0.72, -math.pi / 2])  # in front of the obstacle at (0.25, 0.55)
     u = np.zeros(2)
-    expected, steps = sup._rollout_goal(x, u, veh.position(x))
+    expected, steps = _unbounded_choice(sup, x, u)
     longest = max(k for _, k in sup._rollout_candidates(veh.position(x))) + sup.rollout_follow
-    calls = []
-    step = filt.step
-    filt.step = lambda *a: calls.append(1) or step(*a)
+    calls = _counting(filt)
     sup(x, u)  # first call: no previous position yet
     searching = []
-    for _ in range(8):
+    for i in range(8):
         calls.clear()
-        _, info = sup(x, u)
+        _, info = sup(x + np.array([5e-4 * i, 0.0, 0.0]), u)  # creeping 0.5 mm a call
         assert len(calls) <= 1 + 2 * longest
         searching.append(info.searching)
         if sup.escapes:
@@ -238,16 +268,34 @@ def test_a_spread_out_search_picks_the_all_at_once_choice_in_bounded_calls() -> 
     assert np.allclose(policy.goal, expected[:2]) and sup._escape_left == steps
 
 
-def test_a_spread_out_search_is_dropped_when_the_state_moves_on() -> None:
+def test_a_spread_out_search_is_dropped_when_the_state_moves_on_or_on_reset() -> None:
     veh, _, policy, sup = _supervised(rollouts_per_call=1, patience=1)
     x = np.array([0.25, 0.72, -math.pi / 2])
-    sup(x, np.zeros(2))
-    _, info = sup(x, np.zeros(2))
-    assert info.searching
-    moved = x + np.array([0.1, 0.0, 0.0])  # 0.1 m in one step: not stalled
-    _, info = sup(moved, np.zeros(2))
-    assert not info.searching and sup.escapes == 0
-    assert np.allclose(policy.goal, policy.base_goal)
+    for moved in (x + np.array([0.1, 0.0, 0.0]), None):  # 0.1 m in one step; reset()
+        sup.reset()
+        sup(x, np.zeros(2))
+        _, info = sup(x, np.zeros(2))
+        assert info.searching
+        if moved is None:
+            sup.reset()
+            assert sup._search is None
+        else:
+            _, info = sup(moved, np.zeros(2))
+            assert not info.searching
+        assert sup.escapes == 0 and np.allclose(policy.goal, policy.base_goal)
+
+
+def test_a_search_spread_over_one_call_gives_the_default_trajectory() -> None:
+    """rollouts_per_call ≥ the candidate count runs the whole search in the detecting
+    call: the closed loop is bit for bit the default's."""
+    veh = sf.Vehicle()
+    x0 = np.array([0.25, 0.85, -math.pi / 2])  # the obstacle head-on: escapes happen
+    states = []
+    for k in (None, 14):
+        *_, sup = _supervised(rollouts_per_call=k)
+        states.append(sf.simulate(veh, sup, x0, horizon=6.0, dt=0.1).states)
+        assert sup.escapes >= 1
+    assert np.array_equal(states[0], states[1])
 
 
 def test_bad_supervisor_settings_raise() -> None:
@@ -260,8 +308,13 @@ def test_bad_supervisor_settings_raise() -> None:
         DeadlockSupervisor(veh, filt, policy, dt=0.1, side="left")
     with pytest.raises(ProblemError, match="rollout_angles"):
         DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_angles=())
-    with pytest.raises(ProblemError, match="rollouts_per_call"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollouts_per_call=0)
+    for bad in (0, True, 1.5, "2"):
+        with pytest.raises(ProblemError, match="rollouts_per_call"):
+            DeadlockSupervisor(veh, filt, policy, dt=0.1, rollouts_per_call=bad)
+    with pytest.raises(ProblemError, match="1000 steps"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_follow=980)
+    with pytest.raises(ProblemError, match="rollout_scales"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_scales=("far",))
     for scales in ((), (1.0, 0.0), (math.nan,)):
         with pytest.raises(ProblemError, match="rollout_scales"):
             DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_scales=scales)
