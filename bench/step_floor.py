@@ -87,14 +87,19 @@ def _count_passes(filt: Any, pairs: list[tuple]) -> tuple[Counter, dict]:
     return per_step, inputs
 
 
-def _time_pass(mlp: Any, r: np.ndarray, kind: str, calls: int = 5000) -> float:
-    fn = mlp.value if kind == "value" else mlp.value_and_jacobian
+def _seconds_per_call(fn: Any, *args: Any, calls: int = 5000) -> float:
+    """Mean seconds of ``fn(*args)`` over ``calls`` calls, after 100 untimed ones."""
     for _ in range(100):
-        fn(r)
+        fn(*args)
     t0 = time.perf_counter()
     for _ in range(calls):
-        fn(r)
+        fn(*args)
     return (time.perf_counter() - t0) / calls
+
+
+def _time_pass(mlp: Any, r: np.ndarray, kind: str) -> float:
+    """Seconds per numpy pass of one network: ``"value"`` or ``"value + Jacobian"``."""
+    return _seconds_per_call(mlp.value if kind == "value" else mlp.value_and_jacobian, r)
 
 
 _C_PASS = r"""
@@ -120,7 +125,7 @@ void mlp_value(int L, const int *dims, const double *const *W, const double *con
 """
 
 
-def _c_value_pass(mlp: Any, r: np.ndarray, folder: Path, calls: int = 5000) -> tuple[float, float]:
+def _c_value_pass(mlp: Any, r: np.ndarray, folder: Path) -> tuple[float, float]:
     """(seconds per C value pass through ctypes, max |C − numpy|) for one network."""
     if mlp.activation not in ("tanh", "relu"):
         raise SystemExit(f"--c-probe supports tanh and relu networks, not {mlp.activation}")
@@ -151,12 +156,7 @@ def _c_value_pass(mlp: Any, r: np.ndarray, folder: Path, calls: int = 5000) -> t
     )
     fn(*args)
     error = float(np.max(np.abs(y - mlp.value(r))))
-    for _ in range(100):
-        fn(*args)
-    t0 = time.perf_counter()
-    for _ in range(calls):
-        fn(*args)
-    return (time.perf_counter() - t0) / calls, error
+    return _seconds_per_call(fn, *args), error
 
 
 def _budget(benchmark: Path) -> tuple[float, float]:

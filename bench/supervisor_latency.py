@@ -17,9 +17,6 @@ Usage: ``python bench/supervisor_latency.py RUN [--starts 100] [--seed 0] [--out
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +24,8 @@ import numpy as np
 
 import learning
 import safefilter as sf
+from learning.data import atomic_write_json
+from solvers.study.instances import atomic_write_bytes
 
 try:
     from tqdm import tqdm
@@ -38,13 +37,6 @@ except ImportError:  # pragma: no cover - tqdm ships with the plot extra
 
 SETTINGS: tuple[int | None, ...] = (None, 2, 1)
 """``rollouts_per_call`` values compared (None: the whole search in one call)."""
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def measure(run: Any, starts: np.ndarray, per_call: int | None) -> dict:
@@ -110,9 +102,8 @@ def main() -> int:
         f"python bench/supervisor_latency.py {args.run} --starts {args.starts} --seed {args.seed}"
     )
     md = to_markdown(rows, command)
-    args.out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(args.out / "supervisor_latency.md", md)
-    _atomic_write(args.out / "supervisor_latency.json", json.dumps(rows, indent=2))
+    atomic_write_bytes(args.out / "supervisor_latency.md", md.encode())
+    atomic_write_json(args.out / "supervisor_latency.json", rows)
     print(md)
     return 0
 

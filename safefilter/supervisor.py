@@ -242,7 +242,8 @@ class DeadlockSupervisor:
         ``patience·stall_speed·Δt`` from where it started.
         Measured on the learned vehicle, the benchmark's 100 starts (``python
         bench/supervisor_latency.py runs/vehicle-paper``): None 98/100 with the slowest
-        call 461 ms; 2: 95/100, 109 ms; 1: 88/100, 66 ms (the delayed escapes time out).
+        call 461 ms; 2: 95/100, 109 ms; 1: 88/100, 66 ms (the delayed escapes time out; a
+        second run: 534, 92 and 96 ms — the slowest call is noisy).
     goal_tolerance : float
         Distance to the goal that counts as reached in a rollout (m).
     """
@@ -434,7 +435,7 @@ class DeadlockSupervisor:
 
     def _begin_search(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> _RolloutSearch:
         """A rollout search over every candidate, from copies of the stalled (x, u)."""
-        return _RolloutSearch(x, u, p, self._rollout_candidates(p))
+        return _RolloutSearch(x, u, self._rollout_candidates(p))
 
     def _advance(self, search: _RolloutSearch, count: int) -> bool:
         """Roll out the search's next ``count`` candidates; True once all are scored.
@@ -524,29 +525,27 @@ class DeadlockSupervisor:
         dist = float(np.linalg.norm(p[: goal.size] - goal))
         idle_counts = self.escape_near_goal and self.goal_tolerance < dist < self.near_goal
         blocked = correcting or idle_counts
-        stalled = blocked and self._still(moved)
-        if self._search is not None:  # a spread-out search from an earlier call
-            drift = float(np.linalg.norm(p - self._search.p))
+        search = self._search  # a spread-out search from an earlier call, if any
+        if search is not None:
+            start = np.asarray(self.system.position(search.x), dtype=float)
+            drift = float(np.linalg.norm(p - start))
             if not blocked or drift > self.patience * self.stall_speed * self.dt:
-                self._search = None  # the state moved on: the search's start is stale
-            elif self._advance(self._search, self.rollouts_per_call or 1):
-                self._start_escape(*self._search.result, goal.size)
-                self._search = None
-        elif self._escape_left == 0 and stalled:
+                search = self._search = None  # the state moved on: its start is stale
+        elif self._escape_left == 0 and blocked and self._still(moved):
             self._stalled += 1
         else:
             self._stalled = 0
-        if self._search is None and self._stalled >= self.patience:
-            if self.side != "rollout":
-                self._start_escape(self._escape_goal(p), self.duration, goal.size)
+        if search is None and self._stalled >= self.patience:
+            if self.side == "rollout":
+                search = self._search = self._begin_search(x, u, p)
             else:
-                search = self._begin_search(x, u, p)
-                count = self.rollouts_per_call or len(search.candidates)
-                if self._advance(search, count):
-                    self._start_escape(*search.result, goal.size)
-                else:
-                    self._search = search
+                self._start_escape(self._escape_goal(p), self.duration, goal.size)
             self._stalled = 0
+        if search is not None and self._advance(
+            search, self.rollouts_per_call or len(search.candidates)
+        ):
+            self._start_escape(*search.result, goal.size)
+            self._search = None
         info = SupervisorInfo(
             status=str(res.status),
             filter_result=res,
@@ -568,13 +567,12 @@ class DeadlockSupervisor:
 
 @dataclass
 class _RolloutSearch:
-    """A rollout search in progress: the stalled (x, u) and position p (copies), the
-    candidates (subgoal, escape steps), the index of the next one to roll out, and the
-    best score so far with its candidate's index."""
+    """A rollout search in progress: the stalled (x, u) (copies), the candidates
+    (subgoal, escape steps), the index of the next one to roll out, and the best score
+    so far with its candidate's index."""
 
     x: np.ndarray
     u: np.ndarray
-    p: np.ndarray
     candidates: list[tuple[np.ndarray, int]]
     index: int = 0
     best: float = math.inf
@@ -583,7 +581,6 @@ class _RolloutSearch:
     def __post_init__(self) -> None:
         self.x = np.array(self.x, dtype=float)
         self.u = np.array(self.u, dtype=float)
-        self.p = np.array(self.p, dtype=float)
 
     @property
     def done(self) -> bool:
