@@ -81,17 +81,31 @@ def _passes(values: Any, x: np.ndarray, u: np.ndarray, threshold: float) -> bool
     return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= threshold
 
 
-def _last_passing(ok: Any, good: np.ndarray, bad: np.ndarray, bisections: int) -> np.ndarray:
+def _last_passing(
+    ok: Any, good: np.ndarray, bad: np.ndarray, bisections: int, hint: float | None = None
+) -> tuple[np.ndarray, float]:
     """The point of the segment ``good → bad`` nearest ``bad`` that passes ``ok``, to
-    within 2⁻ᵇⁱˢᵉᶜᵗⁱᵒⁿˢ of its length (bisection; ``good`` passes, ``bad`` does not)."""
-    step, lo, hi = bad - good, 0.0, 1.0
+    within δ = 2⁻ᵇⁱˢᵉᶜᵗⁱᵒⁿˢ of its length, and its fraction s (``good`` passes, ``bad``
+    does not): s passes (or is 0) and s + δ fails (or is 1).
+
+    Bisection, warm-started: a ``hint`` (the fraction this guard ended on last step) is
+    tried first, and kept when it is such a boundary already (1–2 evaluations instead of
+    b). Where ``ok`` is monotone along the segment there is one such s on the δ-grid, so
+    the answer is the bisection's either way; otherwise both are boundaries of the set
+    that passes."""
+    step = bad - good
+    if hint is not None and 0.0 <= hint < 1.0:
+        up = hint + 2.0**-bisections
+        if (hint == 0.0 or ok(good + hint * step)) and (up >= 1.0 or not ok(good + up * step)):
+            return good + hint * step, hint
+    lo, hi = 0.0, 1.0
     for _ in range(bisections):
         mid = 0.5 * (lo + hi)
         if ok(good + mid * step):
             lo = mid
         else:
             hi = mid
-    return good + lo * step
+    return good + lo * step, lo
 
 
 class ICBFFilter:
@@ -164,6 +178,15 @@ class ICBFFilter:
         as RK4, with a quarter of the F evaluations).
     backup_input : (m,) array or None
         u_b for ``lookahead_guard``; None is the centre of ``input_set``.
+    warm_start : bool
+        When True (default), each guard's bisection first tries the fraction it ended on
+        at the previous step, and keeps it when it is still the boundary (``s`` passes,
+        ``s + 2⁻ᵇ`` does not): the same answer wherever the guard's test is monotone
+        along the step, in 1–2 evaluations instead of b. [choice] In a stall the guards
+        bisect on every step (measured on the learned vehicle's 100 benchmark starts:
+        11.4 barrier and 5.2 model evaluations per step, most of them bisections), and
+        consecutive steps end at nearly the same fraction. ``reset()`` forgets the
+        fractions (call it between trajectories).
     lookahead_margin : float
         μ ≥ 0 (units of h) for ``lookahead_guard``. A step u passes when, with
         τ = min(μ, max(0, min_i h_i(x, u_b))), both ``min_i h_i(x⁺, u) ≥ τ`` and
@@ -203,6 +226,7 @@ class ICBFFilter:
         lookahead_guard: bool = False,
         backup_input: Any = None,
         lookahead_margin: float = 0.0,
+        warm_start: bool = True,
     ) -> None:
         if mode not in MODES:
             raise ProblemError(f"mode must be one of {MODES}, got {mode!r}")
@@ -247,6 +271,8 @@ class ICBFFilter:
                 f"lookahead_margin must be finite and >= 0, got {lookahead_margin!r}"
             )
         self.lookahead_margin = float(lookahead_margin)
+        self.warm_start = bool(warm_start)
+        self._hints: dict[str, float] = {}
         self._backup: np.ndarray | None = None
         if backup_input is not None:
             self._backup = np.asarray(backup_input, dtype=float).reshape(-1)
@@ -319,6 +345,17 @@ class ICBFFilter:
             tuple(hi_fin.tolist()),
         )
         self._n, self._m, self._k = n, m, k
+
+    def reset(self) -> None:
+        """Forget the guards' warm-start fractions (call between trajectories)."""
+        self._hints = {}
+
+    def _bisect(self, guard: str, ok: Any, good: np.ndarray, bad: np.ndarray, b: int) -> np.ndarray:
+        """``_last_passing`` with this guard's warm start (``warm_start``)."""
+        hint = self._hints.get(guard) if self.warm_start else None
+        point, fraction = _last_passing(ok, good, bad, b, hint)
+        self._hints[guard] = fraction
+        return point
 
     # ------------------------------------------------------------------- step
     def step(self, x: Any, u: Any) -> tuple[np.ndarray, FilterResult]:
@@ -413,7 +450,7 @@ class ICBFFilter:
 
         if ok(u_next):
             return u_next, False
-        return _last_passing(ok, u, u_next, self.GUARD_BISECTIONS), True
+        return self._bisect("barrier", ok, u, u_next, self.GUARD_BISECTIONS), True
 
     def _lookahead_guard(
         self, x: np.ndarray, u_next: np.ndarray, h_now: np.ndarray
@@ -455,7 +492,7 @@ class ICBFFilter:
 
         if not ok(backup):
             return backup.copy(), True
-        return _last_passing(ok, backup, u_next, self.LOOKAHEAD_BISECTIONS), True
+        return self._bisect("lookahead", ok, backup, u_next, self.LOOKAHEAD_BISECTIONS), True
 
     GUARD_BISECTIONS = 12
     """Bisection steps of the barrier guard (the step is kept to within 2⁻¹² of the largest

@@ -329,7 +329,10 @@ class DeadlockSupervisor:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the history and restore the true goal (call between trajectories)."""
+        """Forget the history and restore the true goal (call between trajectories); resets
+        the filter too where it has ``reset`` (its guards' warm starts)."""
+        if hasattr(self.filt, "reset"):
+            self.filt.reset()
         self.policy.set_goal(None)
         self._last_position: np.ndarray | None = None
         self._stalled = 0

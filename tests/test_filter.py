@@ -535,3 +535,37 @@ def test_lookahead_margin_is_relative_inside_the_band_so_the_car_can_leave_it() 
     toward, res = filt(0.005).step(x, np.zeros(2))
     assert res.guarded
     assert barrier.values(x + 0.1 * toward, np.zeros(2))[0] >= 0.004 - 1e-12
+
+
+def test_last_passing_warm_start_keeps_the_bisection_answer() -> None:
+    """A hint that is the boundary is kept after ≤ 2 tests; any other hint falls back to
+    the bisection; with a monotone test every hint gives the bisection's fraction, and with
+    a non-monotone one the answer is still a boundary (s passes or is 0, s + δ fails)."""
+    from safefilter.filter import _last_passing
+
+    good, bad, b = np.zeros(2), np.array([1.0, -2.0]), 6
+    delta = 2.0**-b
+    for threshold in (0.0, 0.013, 0.5, 0.77, 0.999):
+        calls = []
+
+        def ok(c: np.ndarray, t: float = threshold) -> bool:
+            calls.append(1)
+            return float(c[0]) <= t
+
+        _, plain = _last_passing(ok, good, bad, b)
+        for hint in (None, 0.0, plain, plain + delta, 0.5, 1.0 - delta, 1.0, -0.1):
+            calls.clear()
+            point, s = _last_passing(ok, good, bad, b, hint)
+            assert s == plain
+            np.testing.assert_allclose(point, good + s * (bad - good))
+            if hint == plain:
+                assert len(calls) <= 2
+
+    # non-monotone: passes on [0, 0.2] and [0.5, 0.6]
+    def patchy(c: np.ndarray) -> bool:
+        return float(c[0]) <= 0.2 or 0.5 <= float(c[0]) <= 0.6
+
+    for hint in (None, 0.0, 0.1875, 0.59375, 0.3, 0.9):
+        _, s = _last_passing(patchy, good, bad, b, hint)
+        assert s == 0.0 or patchy(good + s * (bad - good))
+        assert s + delta >= 1.0 or not patchy(good + (s + delta) * (bad - good))

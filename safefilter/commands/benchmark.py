@@ -14,7 +14,10 @@ so an interrupted run resumes. Methods (``--methods``, default all available):
   ``+sup`` each): the learned filter (the paper's neural h_θ) from ``--run``
   (closed form; QP with the default back-end, daqp_direct; QP with OSQP
   direct; the paper's literal input update), with the look-ahead guard
-  (``ICBFFilter(lookahead_guard=True)``);
+  (``ICBFFilter(lookahead_guard=True)``). The closed-form rows (``learned-cf``,
+  ``learned-paper``, ± sup) run the compiled step (``learning.fused_filter``) where
+  it is built, else the numpy one (the report's notes say which);
+- ``learned-cf-numpy``: ``learned-cf`` on the numpy step, beside the compiled one;
 - ``learned-struct-cf``, ``learned-struct-qp`` (and ``+sup``): the same with
   the structured barrier built from the geometry and F_θ
   (``learning.shaping.StructuredBarrier``, γ₀ = 5);
@@ -44,7 +47,7 @@ from ..systems.registry import make_system
 
 __all__ = ["main", "ALL_METHODS", "build"]
 
-FILTER_VARIANTS = (
+SUPERVISED_FILTER_VARIANTS = (
     "learned-cf",
     "learned-qp",
     "learned-qp-osqp",
@@ -52,13 +55,26 @@ FILTER_VARIANTS = (
     "learned-struct-cf",
     "learned-struct-qp",
 )
+FILTER_VARIANTS = (
+    *SUPERVISED_FILTER_VARIANTS[:1],
+    "learned-cf-numpy",
+    *SUPERVISED_FILTER_VARIANTS[1:],
+)
+FUSED_VARIANTS = ("learned-cf", "learned-paper")
+"""Rows whose closed-form step runs compiled (``learning.fused_filter.fuse``) when built."""
+FUSED_PRECISION = {"vehicle": "float32"}
+"""The compiled step's arithmetic per system (float64 elsewhere). [choice] Measured with
+``python bench/fused_precision.py runs/SYSTEM-paper`` (2000 sampled states): on the vehicle
+float32 moves the next input by at most 1.7e-6 against numpy (float64: 3.5e-15), no guard
+decision differs; on the quadrotor-pendulum by up to 1.6e-2, on the quadrotor 1.0e-1 (the
+closed form divides by ‖∂h/∂u‖², small there), so they keep float64."""
 ALL_METHODS = (
     "oracle",
     "oracle+sup",
     "oracle-pi",
     "oracle-pi+sup",
     *FILTER_VARIANTS,
-    *(f"{m}+sup" for m in FILTER_VARIANTS),
+    *(f"{m}+sup" for m in SUPERVISED_FILTER_VARIANTS),
     "nmpc",
     "orca-mapf",
     "cadrl",
@@ -156,7 +172,7 @@ def build(
         if sup:
             pol = GoalSwitchingPolicy.for_system(pol, system)
         opts: dict[str, Any] = dict(dt=run.dt, gamma=STRUCTURED_GAMMA if structured else run.gamma)
-        if base in ("learned-cf", "learned-struct-cf"):
+        if base in ("learned-cf", "learned-cf-numpy", "learned-struct-cf"):
             opts["mode"] = "closed_form"
         elif base in ("learned-qp", "learned-struct-qp"):
             opts.update(mode="qp")
@@ -164,14 +180,19 @@ def build(
             opts.update(mode="qp", solver="osqp_direct")
         else:
             opts.update(mode="closed_form", input_update="paper")
-        filt = ICBFFilter(
+        filt: Any = ICBFFilter(
             dyn,
             barrier,
             TrackingLaw(pol, dyn, run.gain),
             **guard_options(system, kind),
             **opts,
         )
-        return system, (_supervise(system, filt, pol, run.dt) if sup else filt.step)
+        if learned_step(method) == "fused":
+            from learning.fused_filter import fuse
+
+            filt = fuse(filt, FUSED_PRECISION.get(system_name, "float64"))
+        # the filter itself (not its bound step): _record calls its reset() per start
+        return system, (_supervise(system, filt, pol, run.dt) if sup else filt)
     if base == "nmpc":
         from ..nmpc import NMPC
 
@@ -181,6 +202,19 @@ def build(
 
         return system, make_baseline(base.replace("-", "_"), system)
     raise SystemExit(f"unknown method {method!r}; choose from {', '.join(ALL_METHODS)}")
+
+
+def learned_step(method: str) -> str | None:
+    """``"fused"`` where ``method`` runs the compiled step (a ``FUSED_VARIANTS`` row, the
+    extension built), ``"numpy"`` for the other learned rows, None for the rest."""
+    base = method.removesuffix("+sup")
+    if base not in FILTER_VARIANTS:
+        return None
+    if base in FUSED_VARIANTS:
+        from learning.fused_filter import fused_available
+
+        return "fused" if fused_available() else "numpy"
+    return "numpy"
 
 
 def _available(
@@ -277,6 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         config = {**layout, "run": trained} if uses_run else dict(layout)
         if method.endswith("+sup"):
             config["supervisor"] = SUPERVISOR_SETTINGS
+        if learned_step(method) == "fused":  # numpy-step records are not reused for these
+            config["step"] = f"fused-{FUSED_PRECISION.get(args.system, 'float64')}"
         records[method] = run_method(
             builder,
             method,
@@ -306,6 +342,20 @@ def main(argv: list[str] | None = None) -> int:
         "the system's own model (safefilter.baselines.tracking), so costs are comparable.",
         *[f"not run: {s}" for s in skipped],
     ]
+    fused = [m for m in methods if learned_step(m) == "fused"]
+    numpy_only = [m for m in methods if m.removesuffix("+sup") in FUSED_VARIANTS and m not in fused]
+    if fused:
+        precision = FUSED_PRECISION.get(args.system, "float64")
+        notes.append(
+            f"{', '.join(fused)}: the compiled step (learning.fused_filter: the numpy step's "
+            f"math and guards in one C call, networks in {precision}); learned-cf-numpy is "
+            "learned-cf on the numpy step."
+        )
+    if numpy_only:
+        notes.append(
+            f"{', '.join(numpy_only)}: numpy step (the compiled step is not built: reinstall "
+            "with a C compiler)."
+        )
     if args.system != "vehicle":
         notes.append("CADRL in 3-D is planar CADRL plus an altitude loop.")
     command = "safefilter benchmark " + " ".join(
