@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from .checkpoints import LearnedRun, load_network, load_run, save_network
 from .data import generate_data, load_dataset, make_system
+from .fused_filter import fuse, fused_available
 from .learned_filter import filter_from_modules, filter_from_run, supervised_filter_from_run
 from .losses import barrier_loss, one_step_loss, rk4_torch
 from .networks import BarrierNet, DynamicsNet, PolicyNet
@@ -32,6 +33,8 @@ __all__ = [
     "barrier_loss",
     "filter_from_modules",
     "filter_from_run",
+    "fuse",
+    "fused_available",
     "supervised_filter_from_run",
     "generate_data",
     "get_preset",

@@ -196,14 +196,21 @@ def guard_options(system: Any, barrier: str = "network") -> dict[str, Any]:
 
 
 def filter_from_run(
-    run: LearnedRun, mode: str = "closed_form", barrier: str = "network", **filter_options: Any
-) -> ICBFFilter:
+    run: LearnedRun,
+    mode: str = "closed_form",
+    barrier: str = "network",
+    compiled: str | None = None,
+    **filter_options: Any,
+) -> Any:
     """The learned filter of a ``LearnedRun`` (its dt, γ and K unless overridden).
 
     ``barrier="structured"`` uses ``learning.shaping.StructuredBarrier`` on F_θ
     (γ₀ = STRUCTURED_GAMMA unless overridden) instead of the neural h_θ. Both run
     with the input-set and barrier guards; the neural h_θ also with the look-ahead
     guard (``ICBFFilter(lookahead_guard=True)``, backup input the centre of U).
+    ``compiled="float64"`` or ``"float32"`` returns the same filter with its step in
+    one C call (``learning.fused_filter.fuse``; closed form and the neural h_θ only),
+    else the ``ICBFFilter`` itself.
     """
     gamma = STRUCTURED_GAMMA if barrier == "structured" else run.gamma
     options = {
@@ -213,7 +220,7 @@ def filter_from_run(
         **guard_options(run.system, barrier),
         **filter_options,
     }
-    return filter_from_modules(
+    filt = filter_from_modules(
         run.dynamics,
         run.policy,
         run_barrier(run, barrier),
@@ -222,6 +229,11 @@ def filter_from_run(
         input_dim=run.system.input_dim,
         **options,
     )
+    if compiled is None:
+        return filt
+    from .fused_filter import fuse
+
+    return fuse(filt, compiled)
 
 
 def supervised_filter_from_run(
@@ -229,14 +241,19 @@ def supervised_filter_from_run(
     mode: str = "closed_form",
     barrier: str = "network",
     supervisor_options: dict[str, Any] | None = None,
+    compiled: str | None = None,
     **filter_options: Any,
 ) -> DeadlockSupervisor:
     """``filter_from_run`` under the deadlock supervisor: a controller ``(x, u) ->
     (u_next, info)`` whose escapes move π_θ's goal by shifting its position input
     (``GoalSwitchingPolicy``) and whose escape rollouts run on F_θ (the filter's own
-    model). ``supervisor_options`` go to ``DeadlockSupervisor``; call ``reset()``
-    between trajectories."""
+    model). ``supervisor_options`` go to ``DeadlockSupervisor``; ``compiled`` as in
+    ``filter_from_run``; call ``reset()`` between trajectories."""
     filt = filter_from_run(run, mode=mode, barrier=barrier, **filter_options)
     policy = GoalSwitchingPolicy.for_system(filt.law.policy, run.system)
     filt.law = TrackingLaw(policy, filt.dynamics, run.gain)
+    if compiled is not None:
+        from .fused_filter import fuse
+
+        filt = fuse(filt, compiled)
     return DeadlockSupervisor(run.system, filt, policy, dt=run.dt, **(supervisor_options or {}))
