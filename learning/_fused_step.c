@@ -900,7 +900,8 @@ static int read_feat(PyObject *spec, feat_t *f, int in_dim, const char *what) {
         if (f->plain[i] < 0 || f->plain[i] >= f->n) goto bad;
     for (int i = 0; i < f->nang; i++)
         if (f->ang[i] < 0 || f->ang[i] >= f->n) goto bad;
-    if (f->dim != in_dim || f->n > MAX_DIM / 2 || f->m > MAX_DIM / 2) goto bad;
+    if (f->dim != in_dim || f->dim > MAX_DIM || f->n > MAX_DIM / 2 || f->m > MAX_DIM / 2)
+        goto bad;
     return 0;
 bad:
     PyErr_Format(PyExc_ValueError, "%s: feature indices must lie in the state and give the "
@@ -952,9 +953,18 @@ static int Model_init(ModelObject *self, PyObject *args, PyObject *kw) {
         return -1;
     if (read_ints(keep, self->pol.keep, MAX_DIM, &self->pol.nkeep, "keep") < 0) return -1;
     if (read_ints(rest, self->pol.rest, MAX_DIM, &self->pol.nrest, "rest") < 0) return -1;
-    if (self->pol.sat < 0 || self->pol.sat > 2 ||
-        (self->pol.sat == SAT_PRIORITY && self->pol.nkeep + self->pol.nrest != m)) {
-        PyErr_SetString(PyExc_ValueError, "saturation: kind 0-2; priority indices cover u");
+    int bad_sat = self->pol.sat < 0 || self->pol.sat > 2 ||
+                  (self->pol.sat == SAT_PRIORITY && self->pol.nkeep + self->pol.nrest != m);
+    if (self->pol.sat == SAT_PRIORITY && !bad_sat) {
+        int seen[MAX_DIM] = {0};
+        for (int i = 0; i < self->pol.nkeep + self->pol.nrest && !bad_sat; i++) {
+            const int k = i < self->pol.nkeep ? self->pol.keep[i]
+                                              : self->pol.rest[i - self->pol.nkeep];
+            bad_sat = k < 0 || k >= m || seen[k]++;
+        }
+    }
+    if (bad_sat) {
+        PyErr_SetString(PyExc_ValueError, "saturation: kind 0-2; priority indices cover u once");
         return -1;
     }
     /* config: (dt, gamma0, gamma_kind, gain, law_kind, paper, has_set, center, radius,
