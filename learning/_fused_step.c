@@ -13,11 +13,12 @@
  * features r (plain coordinates, cos/sin of angles, then u), the input normalization
  * and output scaling already folded into W_1 and W_L by the Python side.
  *
- * Weights are kept twice: transposed (in × out) for the forward pass, where
- * y += W[:, j]·r_j vectorizes without reassociating sums, and row-major (out × in)
- * for the backward (Jacobian) pass. A layer whose float64 weights are exactly
- * float32 (the trained hidden layers) is stored as float32: half the memory traffic,
- * the same products (accumulation stays float64).
+ * Weights are packed once per layer in panels of outputs (pack_panels), so the forward
+ * pass streams them in order with its accumulators in registers; the networks that need a
+ * gradient (h_θ, π_θ) keep W_lᵀ packed the same way for the backward pass. In float64
+ * (the default) every number is the numpy adapters' own; with float32=True every layer's
+ * weights, activations and sums are float32 (the first and last layers, which carry the
+ * folded normalization, are rounded too), the inputs and outputs stay float64.
  *
  * No numpy C API: arrays come in through the buffer protocol.
  */
@@ -66,8 +67,8 @@ static void pack_panels(const double *W, int out, int in, double *packed) {
 }
 
 /* y (out) = b + W x, W packed by pack_panels: each panel of 32 outputs keeps four 8-wide
-   accumulators in registers and streams its weights in order. Measured on this project's
-   2-core Xeon (AVX-512): see bench/step_floor.py. b may be NULL (zero). */
+   accumulators in registers and streams its weights in order (the whole step's time:
+   bench/fused_precision.py). b may be NULL (zero). */
 KERNEL static void matvec_t(const double *restrict wp, const double *restrict b,
                             const double *restrict x, double *restrict y, int in, int out) {
     int i0 = 0;
@@ -276,7 +277,7 @@ static void mlp_forward32(const mlp_t *net, const double *r, double *y, derivs_t
         const int w = net->dims[l + 1];
         matvec32(net->wt32[l], net->b32[l], a, pre, net->dims[l], w);
         if (net->act == ACT_RELU) {
-            for (int i = 0; i < w; i++) a[i] = pre[i] > 0.0f ? pre[i] : 0.0f;
+            for (int i = 0; i < w; i++) a[i] = pre[i] > 0.0f || pre[i] != pre[i] ? pre[i] : 0.0f;
             if (D) for (int i = 0; i < w; i++) D->d[l][i] = pre[i] > 0.0f ? 1.0 : 0.0;
         } else if (net->act == ACT_TANH) {
             tanh_array32(pre, a, w);
@@ -305,7 +306,8 @@ static void mlp_forward(const mlp_t *net, const double *r, double *y, derivs_t *
         const int w = net->dims[l + 1];
         layer_forward(net, l, cur, pre);
         if (net->act == ACT_RELU) {
-            for (int i = 0; i < w; i++) a[i] = pre[i] > 0.0 ? pre[i] : 0.0;
+            /* np.maximum(pre, 0): NaN stays NaN (the filter's non-finite fallback) */
+            for (int i = 0; i < w; i++) a[i] = pre[i] > 0.0 || pre[i] != pre[i] ? pre[i] : 0.0;
             if (D) for (int i = 0; i < w; i++) D->d[l][i] = pre[i] > 0.0 ? 1.0 : 0.0;
         } else if (net->act == ACT_TANH) {
             tanh_array(pre, a, w);
@@ -416,16 +418,16 @@ typedef struct {
     int nkeep, nrest, keep[MAX_DIM], rest[MAX_DIM];
 } policy_t;
 
-/* π (m) and, when J != NULL, ∂π/∂x (m × n, row-major) at x */
-static void policy_eval(const policy_t *P, const double *x, double *pi, double *J) {
+/* π (m) and, when J != NULL, ∂π/∂x (m × n, row-major) at x; D is scratch for σ′ */
+static void policy_eval(const policy_t *P, const double *x, double *pi, double *J,
+                        derivs_t *D) {
     const int m = P->net.dims[P->net.layers], n = P->feat.n, dim = P->feat.dim;
     double r[MAX_DIM], raw[MAX_DIM], Jr[MAX_DIM * MAX_DIM], gr[MAX_DIM], gx[MAX_DIM];
-    derivs_t D;
     feat_raw(&P->feat, x, NULL, r);
-    mlp_forward(&P->net, r, raw, J ? &D : NULL);
+    mlp_forward(&P->net, r, raw, J ? D : NULL);
     if (J) {
         for (int o = 0; o < m; o++) {
-            mlp_row_gradient(&P->net, &D, o, gr);
+            mlp_row_gradient(&P->net, D, o, gr);
             feat_pullback(&P->feat, r, gr, gx);
             memcpy(Jr + o * n, gx, sizeof(double) * (size_t)n);
         }
@@ -499,6 +501,8 @@ typedef struct {
     int has_hint[2];                /* [barrier guard, look-ahead guard] */
     double hint[2];
     long long passes[4]; /* F values, h values, h gradients, π Jacobians */
+    int ready;           /* __init__ succeeded (it runs once) */
+    derivs_t scratch;    /* σ′ of the passes that need a gradient (kept off the C stack) */
 } ModelObject;
 
 static double bar_value(ModelObject *M, const double *x, const double *u) {
@@ -629,16 +633,15 @@ static void fused_step(ModelObject *M, const double *x, const double *u_in, cons
     if (shift)
         for (int k = 0; k < M->shift_dim; k++) xs[M->shift_index[k]] -= shift[k];
     if (M->paper) {
-        policy_eval(&M->pol, xs, u, NULL);
+        policy_eval(&M->pol, xs, u, NULL, &M->scratch);
     } else {
         memcpy(u, u_in, sizeof(double) * (size_t)m);
     }
     /* rows: h and ∂h/∂(x, u) */
-    double r[MAX_DIM], y[1], gr[MAX_DIM], g[2 * MAX_DIM];
-    derivs_t D;
+    double r[MAX_DIM], y[1], gr[MAX_WIDTH], g[2 * MAX_DIM];
     feat_raw(&M->bar_feat, x, u, r);
-    mlp_forward(&M->bar, r, y, &D);
-    mlp_row_gradient(&M->bar, &D, 0, gr);
+    mlp_forward(&M->bar, r, y, &M->scratch);
+    mlp_row_gradient(&M->bar, &M->scratch, 0, gr);
     feat_pullback(&M->bar_feat, r, gr, g);
     M->passes[2]++;
     const double h = y[0];
@@ -647,7 +650,7 @@ static void fused_step(ModelObject *M, const double *x, const double *u_in, cons
     /* φ */
     double *phi = o->phi;
     if (M->law_kind == 0) {
-        policy_eval(&M->pol, xs, pi, Jpi);
+        policy_eval(&M->pol, xs, pi, Jpi, &M->scratch);
         M->passes[3]++;
         for (int i = 0; i < m; i++) {
             double s = 0.0;
@@ -655,7 +658,7 @@ static void fused_step(ModelObject *M, const double *x, const double *u_in, cons
             phi[i] = s - M->gain * (u[i] - pi[i]);
         }
     } else {
-        policy_eval(&M->pol, xs, pi, NULL);
+        policy_eval(&M->pol, xs, pi, NULL, &M->scratch);
         for (int i = 0; i < m; i++) phi[i] = -M->gain * (u[i] - pi[i]);
     }
     /* p, q */
@@ -788,6 +791,11 @@ static int read_ints(PyObject *seq, int *dst, int max, int *count, const char *w
         long v = PyLong_AsLong(PySequence_Fast_GET_ITEM(fast, i));
         if (v == -1 && PyErr_Occurred()) {
             Py_DECREF(fast);
+            return -1;
+        }
+        if (v < -1000000 || v > 1000000) { /* indices and counts: far below this */
+            Py_DECREF(fast);
+            PyErr_Format(PyExc_ValueError, "%s: entry %ld out of range", what, v);
             return -1;
         }
         dst[i] = (int)v;
@@ -925,6 +933,10 @@ static int Model_init(ModelObject *self, PyObject *args, PyObject *kw) {
     if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOOOO|p", names, &dyn, &dynf, &bar, &barf,
                                      &pol, &polf, &sat, &cfg, &f32))
         return -1;
+    if (self->ready) {
+        PyErr_SetString(PyExc_TypeError, "a Model is initialized once; build a new one");
+        return -1;
+    }
     mlp_free(&self->dyn);
     mlp_free(&self->bar);
     mlp_free(&self->pol.net);
@@ -988,7 +1000,15 @@ static int Model_init(ModelObject *self, PyObject *args, PyObject *kw) {
         }
     memset(self->passes, 0, sizeof(self->passes));
     self->has_hint[0] = self->has_hint[1] = 0;
+    self->ready = 1;
     return 0;
+}
+
+static int require_ready(ModelObject *self) {
+    if (self->ready) return 0;
+    PyErr_SetString(PyExc_RuntimeError, "Model is not initialized (its __init__ failed or "
+                    "was not called)");
+    return -1;
 }
 
 static PyObject *doubles_to_bytes(const double *a, int k) {
@@ -998,6 +1018,7 @@ static PyObject *doubles_to_bytes(const double *a, int k) {
 /* step(x, u, shift_or_None) -> (values, status, guarded): values the bytes of the float64
    array [u_next (m), v (m), p (m), φ (m), h, q] */
 static PyObject *Model_step(ModelObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (require_ready(self) < 0) return NULL;
     if (nargs != 3) {
         PyErr_SetString(PyExc_TypeError, "step(x, u, shift) takes 3 arguments");
         return NULL;
@@ -1025,6 +1046,7 @@ static PyObject *Model_step(ModelObject *self, PyObject *const *args, Py_ssize_t
 
 /* dynamics(x, u) -> F (bytes): F_θ's value alone */
 static PyObject *Model_dynamics(ModelObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (require_ready(self) < 0) return NULL;
     if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "dynamics(x, u) takes 2 arguments");
         return NULL;
@@ -1038,6 +1060,7 @@ static PyObject *Model_dynamics(ModelObject *self, PyObject *const *args, Py_ssi
 
 /* barrier(x, u) -> h: h_θ's value alone */
 static PyObject *Model_barrier(ModelObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (require_ready(self) < 0) return NULL;
     if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "barrier(x, u) takes 2 arguments");
         return NULL;
@@ -1050,6 +1073,7 @@ static PyObject *Model_barrier(ModelObject *self, PyObject *const *args, Py_ssiz
 
 /* policy(x, shift_or_None) -> (pi, J) bytes: π_θ and ∂π/∂x (m × n row-major) */
 static PyObject *Model_policy(ModelObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (require_ready(self) < 0) return NULL;
     if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "policy(x, shift) takes 2 arguments");
         return NULL;
@@ -1060,7 +1084,7 @@ static PyObject *Model_policy(ModelObject *self, PyObject *const *args, Py_ssize
         if (read_doubles(args[1], shift, self->shift_dim, "shift") < 0) return NULL;
         for (int k = 0; k < self->shift_dim; k++) x[self->shift_index[k]] -= shift[k];
     }
-    policy_eval(&self->pol, x, pi, J);
+    policy_eval(&self->pol, x, pi, J, &self->scratch);
     return Py_BuildValue("(NN)", doubles_to_bytes(pi, self->m),
                          doubles_to_bytes(J, self->m * self->n));
 }
@@ -1068,6 +1092,7 @@ static PyObject *Model_policy(ModelObject *self, PyObject *const *args, Py_ssize
 /* passes() -> (F values, h values, h gradients, π Jacobians) since creation */
 static PyObject *Model_passes(ModelObject *self, PyObject *unused) {
     (void)unused;
+    if (require_ready(self) < 0) return NULL;
     return Py_BuildValue("(LLLL)", self->passes[0], self->passes[1], self->passes[2],
                          self->passes[3]);
 }
@@ -1075,6 +1100,7 @@ static PyObject *Model_passes(ModelObject *self, PyObject *unused) {
 /* reset(): forget the guards' warm-start fractions */
 static PyObject *Model_reset(ModelObject *self, PyObject *unused) {
     (void)unused;
+    if (require_ready(self) < 0) return NULL;
     self->has_hint[0] = self->has_hint[1] = 0;
     Py_RETURN_NONE;
 }

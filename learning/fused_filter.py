@@ -10,15 +10,19 @@ whose ``step(x, u)`` computes what ``filt.step(x, u)`` computes::
     u⁺ = u + Δt(φ + v*)  (or π(x) + Δt v* in the paper's mode),
 
 then the input-set, barrier and look-ahead guards, with the same tests in the same
-order, in one call into C (``learning/_fused_step.c``, built at install). Only the
-float64 rounding differs (sums run in another order): on random networks and states
-the next inputs agree to ~1e-12 (tests/test_fused_filter.py), so a guard's bisection
-can, rarely, end one step of 2⁻¹² elsewhere.
+order, in one call into C (``learning/_fused_step.c``, built at install). In float64
+(the default) only the rounding differs (sums run in another order): on random networks
+and states the next inputs agree to ~1e-12 (tests/test_fused_filter.py), so a guard's
+bisection can, rarely, end one step of 2⁻¹² elsewhere. ``precision="float32"`` runs the
+networks in float32 (weights, activations and sums; inputs and outputs stay float64): the
+precision they were trained in, 1.6× faster again, but check it on your own model first
+(``python bench/fused_precision.py RUN``: on the vehicle it moves the next input by
+≤ 1.7e-6, on the quadrotors by up to 0.1, where the closed form divides by a small
+‖∂h/∂u‖²).
 
-[choice] Why: a learned step in numpy costs ~378 µs, of which the network passes are
-half and Python the rest (``bench/step_floor.py``); one C call removes both overheads.
-The trained hidden layers are float32 numbers, so they are stored as float32 there
-(exactly; products and sums stay float64), which halves the memory the passes read.
+[choice] Why: a learned step in numpy costs ~360 µs, of which the network passes are
+half and Python the rest (``bench/step_floor.py``); one C call removes both overheads
+(102 µs in float64, 64 µs in float32 on the vehicle's sampled states).
 """
 
 from __future__ import annotations

@@ -10,9 +10,15 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import safefilter as sf  # noqa: E402
-from learning.fast_inference import NumpyBarrier, NumpyDynamics, NumpyPolicy  # noqa: E402
+from learning.fast_inference import (  # noqa: E402
+    NumpyBarrier,
+    NumpyDynamics,
+    NumpyPolicy,
+    NumpyStructuredBarrier,
+)
 from learning.fused_filter import FusedFilter, fuse, fused_available  # noqa: E402
 from learning.networks import BarrierNet, DynamicsNet, PolicyNet  # noqa: E402
+from learning.shaping import StructuredBarrier  # noqa: E402
 from safefilter.class_k import CubicClassK  # noqa: E402
 from safefilter.filter import ICBFFilter  # noqa: E402
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw  # noqa: E402
@@ -43,15 +49,22 @@ def _randomize(module: torch.nn.Module, seed: int, shift: float = 0.0) -> torch.
 
 
 def _parts(
-    activation: str = "relu", saturation: Any = 0.45, priority: tuple = (), h_shift: float = -0.07
+    activation: str = "relu",
+    saturation: Any = 0.45,
+    priority: tuple = (),
+    h_shift: float = -0.07,
+    hidden: tuple | None = None,
 ) -> tuple:
     torch.manual_seed(0)  # the layers' initial weights: the same networks in every test
-    dyn = _randomize(DynamicsNet(N, M, activation="tanh", angle_indices=ANGLES), 0)
+    widths: dict[str, Any] = {} if hidden is None else {"hidden": hidden}
+    dyn = _randomize(DynamicsNet(N, M, activation="tanh", angle_indices=ANGLES, **widths), 0)
     pol_kw: dict[str, Any] = dict(angle_indices=ANGLES, saturation=saturation)
     if priority:
         pol_kw.update(saturation_priority=priority)
-    pol = _randomize(PolicyNet(N, M, **pol_kw), 1)
-    bar = _randomize(BarrierNet(N, M, activation=activation, angle_indices=ANGLES), 2, h_shift)
+    pol = _randomize(PolicyNet(N, M, **pol_kw, **widths), 1)
+    bar = _randomize(
+        BarrierNet(N, M, activation=activation, angle_indices=ANGLES, **widths), 2, h_shift
+    )
     with torch.no_grad():  # h_θ steep in u, so one Δt step of u can cross h = 0
         bar.mlp.net[0].weight[:, -M:] *= 20.0
     return NumpyDynamics(dyn), NumpyPolicy(pol), NumpyBarrier(bar)
@@ -210,16 +223,25 @@ def test_fused_follows_goal_switching_shift_and_supervisor() -> None:
     np.testing.assert_allclose(b.states, a.states, atol=1e-8)
 
 
-def test_fused_non_finite_state_falls_back_like_numpy() -> None:
+@pytest.mark.parametrize("config", ["all guards", "barrier guard only"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_fused_non_finite_state_falls_back_like_numpy(config: str, bad: float) -> None:
+    """A NaN or inf in x reaches every network (ReLU keeps NaN, as np.maximum does): the
+    same fallback, status, guard flag and next input as the numpy filter."""
     F, pi, h = _parts()
-    ref = _filter(F, pi, h)
+    ref = _filter(F, pi, h, **CONFIGS[config])
     fused = fuse(ref)
-    x, u = np.array([np.nan, 0.2, 0.1]), np.array([0.1, -0.1])
-    a, ra = ref.step(x, u)
-    b, rb = fused.step(x, u)
-    assert rb.status == ra.status == Status.SOLVER_FAILED and rb.fallback
-    np.testing.assert_array_equal(b, a)  # both park at the backup input
-    assert np.all(np.isfinite(b)) and np.all(rb.v == 0.0)
+    u = np.array([0.1, -0.1])
+    for k in range(N):
+        x = np.array([0.3, 0.2, 0.1])
+        x[k] = bad
+        a, ra = ref.step(x, u)
+        b, rb = fused.step(x, u)
+        assert rb.status == ra.status and rb.fallback == ra.fallback
+        assert rb.guarded == ra.guarded
+        np.testing.assert_array_equal(b, a)
+        np.testing.assert_array_equal(rb.h, ra.h)  # NaN where numpy's is NaN
+        assert np.all(np.isfinite(b)) and np.all(np.isfinite(rb.v))
 
 
 def test_fused_rejects_what_it_does_not_compile() -> None:
@@ -234,11 +256,36 @@ def test_fused_rejects_what_it_does_not_compile() -> None:
         fuse(_filter(F, pi, h, gamma=lambda v: 2.0 * v))
     with pytest.raises(ProblemError, match="ICBFFilter"):
         fuse(object())  # type: ignore[arg-type]
+    structured = NumpyStructuredBarrier(StructuredBarrier(F_module(), sf.Vehicle()), F)
+    with pytest.raises(ProblemError, match="NumpyBarrier"):
+        fuse(_filter(F, pi, structured))
+    with pytest.raises(ProblemError, match="layer"):  # wider than the C code's 512
+        fuse(_filter(NumpyDynamics(DynamicsNet(N, M, hidden=(600,), angle_indices=ANGLES)), pi, h))
     fused = fuse(_filter(F, pi, h))
     with pytest.raises(ProblemError, match=r"shape \(3,\)"):
         fused.step(np.zeros(4), np.zeros(M))
     with pytest.raises(ProblemError, match=r"u \(2,\)"):
         fused.step(np.zeros(N), np.zeros(3))
+
+
+def F_module() -> Any:
+    torch.manual_seed(2)
+    return DynamicsNet(N, M, angle_indices=ANGLES)
+
+
+def test_compiled_model_is_initialized_once_and_refuses_use_before() -> None:
+    F, pi, h = _parts()
+    fused = fuse(_filter(F, pi, h))
+    model = fused._model
+    with pytest.raises(TypeError, match="once"):
+        model.__init__(*[None] * 8)
+    blank = type(model).__new__(type(model))
+    with pytest.raises(RuntimeError, match="not initialized"):
+        blank.step(np.zeros(N), np.zeros(M), None)
+    with pytest.raises(RuntimeError, match="not initialized"):
+        blank.barrier(np.zeros(N), np.zeros(M))
+    with pytest.raises(ValueError, match="float64"):
+        model.step(np.zeros(N, dtype=np.float32), np.zeros(M), None)
 
 
 def test_fused_counts_network_passes() -> None:
@@ -285,15 +332,26 @@ def test_warm_started_guards_match_plain_bisection_with_fewer_passes() -> None:
 
 
 def test_fused_reset_forgets_the_warm_start() -> None:
+    """After reset() the first bisecting step costs what a fresh filter's does (no hint),
+    and repeating it warm costs less: the hint was kept, then dropped."""
     F, pi, h = _parts()
     fused = fuse(_filter(F, pi, h))
-    x, u = _points(1, 5)[0]
-    points = [(x, u)] + _points(40, 6)
-    first = [fused.step(a, b)[0] for a, b in points]
+    for x, u in _points(150, 0):
+        before = fused.passes()["h values"]
+        fused.step(x, u)
+        if fused.passes()["h values"] - before >= fused.reference.GUARD_BISECTIONS:
+            break
+
+    def cost() -> int:
+        before = fused.passes()["h values"]
+        fused.step(x, u)
+        return fused.passes()["h values"] - before
+
     fused.reset()
-    again = [fused.step(a, b)[0] for a, b in points]
-    for a, b in zip(first, again):
-        np.testing.assert_array_equal(a, b)
+    cold = cost()
+    warm = cost()
+    fused.reset()
+    assert cost() == cold and warm < cold
 
 
 def test_float32_networks_match_float64_to_float32_rounding() -> None:
@@ -312,3 +370,34 @@ def test_float32_networks_match_float64_to_float32_rounding() -> None:
         )
     with pytest.raises(ProblemError, match="precision"):
         fuse(ref, "float16")
+
+
+def test_float32_step_stays_near_the_numpy_step() -> None:
+    """The whole float32 step (networks, closed form, guards) on the random networks:
+    next inputs within 1e-4 of numpy's where no guard decision flips, and flips rare."""
+    F, pi, h = _parts()
+    ref = _filter(F, pi, h)
+    f32 = fuse(ref, "float32")
+    flips = 0
+    for x, u in _points(150, 9):
+        a, ra = ref.step(x, u)
+        b, rb = f32.step(x, u)
+        assert np.all(np.isfinite(b))
+        if rb.guarded != ra.guarded or np.max(np.abs(b - a)) > 1e-4:
+            flips += 1
+        else:
+            np.testing.assert_allclose(b, a, atol=1e-4)
+    assert flips <= 3
+
+
+@pytest.mark.parametrize("hidden", [(40,), (44, 20), (72, 8)])
+def test_fused_odd_widths_use_every_panel(hidden: tuple) -> None:
+    """Widths that are not multiples of 32 (or 64 in float32): the 8/16-wide and single
+    panels of the packed kernels, against the numpy step."""
+    F, pi, h = _parts(hidden=hidden)
+    ref = _filter(F, pi, h)
+    fused, f32 = fuse(ref), fuse(ref, "float32")
+    for x, u in _points(40, 10):
+        _assert_same_step(ref, fused, x, u)
+        np.testing.assert_allclose(f32.dynamics(x, u), F(x, u), rtol=1e-5, atol=1e-5)
+        assert f32._model.barrier(x, u) == pytest.approx(float(h.values(x, u)[0]), abs=1e-5)

@@ -94,3 +94,16 @@ def test_cli_help_and_unknown_command() -> None:
 
     assert main(["--help"]) == 0
     assert main(["no-such-command"]) == 2
+
+
+def test_compiled_step_is_built_where_a_c_compiler_is() -> None:
+    """setup.py's extension is optional (the install succeeds without a compiler); where
+    one is on PATH a failed build must not pass unnoticed as skipped fused tests."""
+    import shutil
+
+    if not any(shutil.which(cc) for cc in ("cc", "gcc", "clang")):
+        pytest.skip("no C compiler on PATH: the numpy step is the only one")
+    pytest.importorskip("torch")
+    from learning.fused_filter import fused_available
+
+    assert fused_available(), "learning._fused_step did not build: see pip's build log"

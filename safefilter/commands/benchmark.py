@@ -311,6 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         config = {**layout, "run": trained} if uses_run else dict(layout)
         if method.endswith("+sup"):
             config["supervisor"] = SUPERVISOR_SETTINGS
+        if method.startswith(("learned", "oracle")):  # the filter rows' guards
+            config["guards"] = "warm-start"
         if learned_step(method) == "fused":  # numpy-step records are not reused for these
             config["step"] = f"fused-{FUSED_PRECISION.get(args.system, 'float64')}"
         records[method] = run_method(
