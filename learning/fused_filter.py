@@ -33,11 +33,15 @@ from typing import Any
 import numpy as np
 
 from safefilter.class_k import CubicClassK, LinearClassK
-from safefilter.filter import FilterResult, ICBFFilter
+from safefilter.filter import (
+    FilterResult,
+    ICBFFilter,
+    closed_form_solution,
+    non_finite_solution,
+)
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw
 from safefilter.sets import Ball
 from safefilter.supervisor import GoalSwitchingPolicy
-from solvers import ICBFSolution, Status
 from solvers.exceptions import ProblemError
 
 from .fast_inference import NumpyBarrier, NumpyDynamics, NumpyPolicy
@@ -53,8 +57,6 @@ PRECISIONS = ("float64", "float32")
 """The compiled networks' arithmetic: float64 (the numpy adapters' own, to rounding) or
 float32 (the precision the networks were trained in; weights, activations and sums)."""
 
-_INFEASIBLE_MESSAGE = "‖p‖ ≈ 0 and q > 0: no v satisfies the row; fallback v = 0"
-_NON_FINITE_MESSAGE = "model returned non-finite h, F, φ or gradients; v = 0"
 _ZERO_SLACK = np.zeros(1)
 _ZERO_SLACK.flags.writeable = False  # one row, never slack: shared by every step's solution
 
@@ -92,7 +94,7 @@ def _saturation_spec(policy: NumpyPolicy) -> tuple[int, float, float, float, lis
 def _policy_parts(law: Any) -> tuple[NumpyPolicy, GoalSwitchingPolicy | None]:
     policy = law.policy
     if isinstance(policy, GoalSwitchingPolicy):
-        if policy._replace or not isinstance(policy.base, NumpyPolicy):
+        if not policy.shifts_input or not isinstance(policy.base, NumpyPolicy):
             raise ProblemError(
                 "fuse: a GoalSwitchingPolicy must shift the position input of a NumpyPolicy "
                 f"(got base {type(policy.base).__name__})"
@@ -137,27 +139,20 @@ def _check_supported(filt: ICBFFilter) -> None:
 
 
 class FusedDynamics:
-    """F_θ(x, u) (n,) through the compiled model (the same map as the filter's
-    ``NumpyDynamics``, to float64 rounding): the model the supervisor's rollouts
-    integrate. Batched (N, n) inputs are evaluated row by row."""
+    """F_θ(x, u) (n,) through the compiled model (the filter's ``NumpyDynamics`` to
+    float64 rounding, or in float32): the model the supervisor's rollouts integrate."""
 
-    def __init__(self, model: Any, reference: NumpyDynamics, n: int, m: int) -> None:
-        self._model, self.reference, self.n, self.m = model, reference, n, m
+    def __init__(self, model: Any, n: int, m: int) -> None:
+        self._model, self.n, self.m = model, n, m
 
     def __call__(self, x: Any, u: Any) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=float)
         u = np.ascontiguousarray(u, dtype=float)
-        if x.ndim == 2:
-            return np.stack([self(xi, ui) for xi, ui in zip(x, u)])
         if x.shape != (self.n,) or u.shape != (self.m,):
             raise ProblemError(
                 f"x must have shape ({self.n},) and u ({self.m},), got {x.shape}, {u.shape}"
             )
         return np.frombuffer(self._model.dynamics(x, u), dtype=float).copy()
-
-    def value_and_jacobian(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
-        """F and ∂F/∂(x, u) of the numpy reference (the compiled model has no Jacobian)."""
-        return self.reference.value_and_jacobian(x, u)
 
 
 class FusedFilter:
@@ -184,14 +179,12 @@ class FusedFilter:
         n, m = int(dyn.features.n), int(dyn.features.m)
         if bar.features.n != n or bar.features.m != m or policy.features.n != n:
             raise ProblemError("fuse: F_θ, h_θ and π_θ must share the state and input sizes")
-        if switching is not None:
-            shift_index = [int(i) for i in np.asarray(switching._index).reshape(-1)]
-        else:
-            shift_index = []
+        index = None if switching is None else switching.position_index
+        shift_index = [] if index is None else [int(i) for i in np.asarray(index).reshape(-1)]
         gamma = filt.gamma
         center = np.zeros(m) if filt.input_set is None else np.asarray(filt.input_set.center)
         radius = 0.0 if filt.input_set is None else float(filt.input_set.radius)
-        backup = np.zeros(m) if filt._backup is None else np.asarray(filt._backup)
+        backup = np.zeros(m) if filt.backup_input is None else np.asarray(filt.backup_input)
         config = (
             filt.dt,
             float(gamma.gamma0),
@@ -229,7 +222,7 @@ class FusedFilter:
         self.precision = precision
         self.n, self.m = n, m
         self._switching = switching
-        self.dynamics = FusedDynamics(self._model, dyn, n, m)
+        self.dynamics = FusedDynamics(self._model, n, m)
         self._no_bounds = np.zeros(m, dtype=bool)
         self._no_bounds.flags.writeable = False  # shared by every step's solution
 
@@ -267,7 +260,7 @@ class FusedFilter:
             raise ProblemError(
                 f"x must have shape ({self.n},) and u ({self.m},), got {x.shape}, {u.shape}"
             )
-        shift = None if self._switching is None else self._switching._shift
+        shift = None if self._switching is None else self._switching.shift
         if shift is not None:
             shift = np.ascontiguousarray(shift, dtype=float)
         packed, status, guarded = self._model.step(x, u, shift)
@@ -276,20 +269,9 @@ class FusedFilter:
         u_next, v, p, phi = a[:m], a[m : 2 * m], a[2 * m : 3 * m], a[3 * m : 4 * m]
         h, q = a[4 * m : 4 * m + 1], a[4 * m + 1 :]
         if status == 2:
-            sol = ICBFSolution(
-                v, _ZERO_SLACK, Status.SOLVER_FAILED, (), "none", 0.0, self._no_bounds,
-                _NON_FINITE_MESSAGE,
-            )  # fmt: skip
-        elif status == 1:
-            sol = ICBFSolution(
-                v, _ZERO_SLACK, Status.INFEASIBLE, (), "closed_form", 0.0, self._no_bounds,
-                _INFEASIBLE_MESSAGE,
-            )  # fmt: skip
-        else:
-            active = (0,) if q[0] > 0.0 else ()
-            sol = ICBFSolution(
-                v, _ZERO_SLACK, Status.SOLVED, active, "closed_form", 0.0, self._no_bounds
-            )
+            sol = non_finite_solution(v, _ZERO_SLACK, self._no_bounds)
+        else:  # the closed form ran inside the call: its time is part of compute_time
+            sol = closed_form_solution(v, q[0], status == 1, 0.0, _ZERO_SLACK, self._no_bounds)
         result = FilterResult(
             u_next,
             v,

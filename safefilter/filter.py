@@ -75,6 +75,37 @@ class FilterResult:
         return self.solution.fallback
 
 
+INFEASIBLE_MESSAGE = "‖p‖ ≈ 0 and q > 0: no v satisfies the row; fallback v = 0"
+NON_FINITE_MESSAGE = "model returned non-finite h, F, φ or gradients; v = 0"
+
+
+def closed_form_solution(
+    v: np.ndarray,
+    q: float,
+    infeasible: bool,
+    solve_time: float,
+    slack: np.ndarray,
+    bound_active: np.ndarray,
+) -> ICBFSolution:
+    """The closed-form mode's record of one row: solved (row active when q > 0) or
+    infeasible (‖p‖ ≈ 0 with q > 0, v = 0). ``slack`` (1,) and ``bound_active`` (m,)
+    are zeros (the closed form has neither); shared by the compiled step."""
+    if infeasible:
+        return ICBFSolution(
+            v, slack, Status.INFEASIBLE, (), "closed_form", solve_time, bound_active,
+            INFEASIBLE_MESSAGE,
+        )  # fmt: skip
+    active = (0,) if q > 0.0 else ()
+    return ICBFSolution(v, slack, Status.SOLVED, active, "closed_form", solve_time, bound_active)
+
+
+def non_finite_solution(v: np.ndarray, slack: np.ndarray, bound_active: np.ndarray) -> ICBFSolution:
+    """The record of a step whose model returned NaN/inf: v = 0, solver-failed."""
+    return ICBFSolution(
+        v, slack, Status.SOLVER_FAILED, (), "none", 0.0, bound_active, NON_FINITE_MESSAGE
+    )
+
+
 def _passes(values: Any, x: np.ndarray, u: np.ndarray, threshold: float) -> bool:
     """Every barrier value at (x, u) is finite and ≥ ``threshold``."""
     h = np.asarray(values(x, u), dtype=float)
@@ -346,6 +377,11 @@ class ICBFFilter:
         )
         self._n, self._m, self._k = n, m, k
 
+    @property
+    def backup_input(self) -> np.ndarray | None:
+        """u_b of the look-ahead guard (``backup_input``, else the centre of ``input_set``)."""
+        return self._backup
+
     def reset(self) -> None:
         """Forget the guards' warm-start fractions (call between trajectories)."""
         self._hints = {}
@@ -505,32 +541,15 @@ class ICBFFilter:
     def _closed_form(self, p: np.ndarray, q: float) -> ICBFSolution:
         t0 = time.perf_counter()
         v, infeasible = closed_form(p, q, return_info=True)
-        if infeasible:
-            status = Status.INFEASIBLE
-            msg = "‖p‖ ≈ 0 and q > 0: no v satisfies the row; fallback v = 0"
-        else:
-            status, msg = Status.SOLVED, ""
-        active = (0,) if (q > 0.0 and not infeasible) else ()
-        return ICBFSolution(
+        return closed_form_solution(
             v,
-            np.zeros(1),
-            status,
-            active,
-            "closed_form",
+            q,
+            bool(infeasible),
             time.perf_counter() - t0,
+            np.zeros(1),
             np.zeros(p.size, dtype=bool),
-            msg,
         )
 
     def _non_finite(self, k: int) -> ICBFSolution:
         m = self._m or 0
-        return ICBFSolution(
-            np.zeros(m),
-            np.zeros(k),
-            Status.SOLVER_FAILED,
-            (),
-            "none",
-            0.0,
-            np.zeros(m, dtype=bool),
-            "model returned non-finite h, F, φ or gradients; v = 0",
-        )
+        return non_finite_solution(np.zeros(m), np.zeros(k), np.zeros(m, dtype=bool))

@@ -146,6 +146,21 @@ class GoalSwitchingPolicy:
         """The original goal."""
         return self._goal
 
+    @property
+    def shifts_input(self) -> bool:
+        """True when subgoals shift the base policy's position input (no ``goal`` field)."""
+        return not self._replace
+
+    @property
+    def position_index(self) -> np.ndarray | None:
+        """The state indices the shift applies to (None for a goal-replacing policy)."""
+        return None if self._replace else self._index
+
+    @property
+    def shift(self) -> np.ndarray | None:
+        """The shift s − goal applied to the position input now (None: the original goal)."""
+        return self._shift
+
     def set_goal(self, goal: np.ndarray | None) -> None:
         """Steer to ``goal``; None restores the original goal."""
         if self._replace:

@@ -9,6 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from helpers import randomize_normalization  # noqa: E402
+
 import safefilter as sf  # noqa: E402
 from learning.fast_inference import (  # noqa: E402
     NumpyBarrier,
@@ -35,14 +37,9 @@ FIELDS = ("v", "h", "p", "q", "phi")
 
 def _randomize(module: torch.nn.Module, seed: int, shift: float = 0.0) -> torch.nn.Module:
     """Random normalization buffers; ``shift`` moves the last bias (h_θ: the safe fraction)."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, buf in module.named_buffers():
-            if name.endswith("mean"):
-                buf.copy_(0.3 * torch.randn(buf.shape, generator=g))
-            elif name.endswith("std"):
-                buf.copy_(0.5 + torch.rand(buf.shape, generator=g))
-        if shift:
+    randomize_normalization(module, seed)
+    if shift:
+        with torch.no_grad():
             list(module.parameters())[-1].add_(shift)
     return module
 

@@ -9,6 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from helpers import randomize_normalization  # noqa: E402
+
 import safefilter as sf  # noqa: E402
 from learning.fast_inference import (  # noqa: E402
     NumpyBarrier,
@@ -22,14 +24,7 @@ from safefilter.torch_models import TorchBarrier, TorchDynamics, TorchPolicy  # 
 
 
 def _randomize(module: torch.nn.Module, seed: int) -> torch.nn.Module:
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, buf in module.named_buffers():
-            if name.endswith("mean"):
-                buf.copy_(0.3 * torch.randn(buf.shape, generator=g))
-            elif name.endswith("std"):
-                buf.copy_(0.5 + torch.rand(buf.shape, generator=g))
-    return module.double()
+    return randomize_normalization(module, seed).double()
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu", "softplus"])

@@ -68,6 +68,13 @@ FUSED_PRECISION = {"vehicle": "float32"}
 float32 moves the next input by at most 1.7e-6 against numpy (float64: 3.5e-15), no guard
 decision differs; on the quadrotor-pendulum by up to 1.6e-2, on the quadrotor 1.0e-1 (the
 closed form divides by ‖∂h/∂u‖², small there), so they keep float64."""
+
+
+def fused_precision(system_name: str) -> str:
+    """The compiled step's precision for ``system_name`` (FUSED_PRECISION, else float64)."""
+    return FUSED_PRECISION.get(system_name, "float64")
+
+
 ALL_METHODS = (
     "oracle",
     "oracle+sup",
@@ -190,7 +197,7 @@ def build(
         if learned_step(method) == "fused":
             from learning.fused_filter import fuse
 
-            filt = fuse(filt, FUSED_PRECISION.get(system_name, "float64"))
+            filt = fuse(filt, fused_precision(system_name))
         # the filter itself (not its bound step): _record calls its reset() per start
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt)
     if base == "nmpc":
@@ -314,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         if method.startswith(("learned", "oracle")):  # the filter rows' guards
             config["guards"] = "warm-start"
         if learned_step(method) == "fused":  # numpy-step records are not reused for these
-            config["step"] = f"fused-{FUSED_PRECISION.get(args.system, 'float64')}"
+            config["step"] = f"fused-{fused_precision(args.system)}"
         records[method] = run_method(
             builder,
             method,
@@ -347,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     fused = [m for m in methods if learned_step(m) == "fused"]
     numpy_only = [m for m in methods if m.removesuffix("+sup") in FUSED_VARIANTS and m not in fused]
     if fused:
-        precision = FUSED_PRECISION.get(args.system, "float64")
+        precision = fused_precision(args.system)
         notes.append(
             f"{', '.join(fused)}: the compiled step (learning.fused_filter: the numpy step's "
             f"math and guards in one C call, networks in {precision}); learned-cf-numpy is "
