@@ -45,74 +45,6 @@ enum { STATUS_SOLVED = 0, STATUS_INFEASIBLE = 1, STATUS_NONFINITE = 2 };
 
 /* ------------------------------------------------------------------ kernels */
 
-typedef double v8d __attribute__((vector_size(64)));
-
-/* Panel width of output i0 in a matrix with `out` outputs: 32 while 32 remain, then 8,
-   then 1. A panel of width P starting at output i0 holds its in × P weights contiguously
-   at offset i0·in, column j's P values together (pack_panels). */
-static int panel_width(int i0, int out) {
-    const int full32 = out / 32 * 32, full8 = full32 + (out - full32) / 8 * 8;
-    return i0 < full32 ? 32 : (i0 < full8 ? 8 : 1);
-}
-
-/* packed[i0·in + j·P + k] = W[i0 + k, j] for W (out × in) row-major */
-static void pack_panels(const double *W, int out, int in, double *packed) {
-    for (int i0 = 0; i0 < out;) {
-        const int P = panel_width(i0, out);
-        for (int j = 0; j < in; j++)
-            for (int k = 0; k < P; k++)
-                packed[(size_t)i0 * in + (size_t)j * P + k] = W[(size_t)(i0 + k) * in + j];
-        i0 += P;
-    }
-}
-
-/* y (out) = b + W x, W packed by pack_panels: each panel of 32 outputs keeps four 8-wide
-   accumulators in registers and streams its weights in order (the whole step's time:
-   bench/fused_precision.py). b may be NULL (zero). */
-KERNEL static void matvec_t(const double *restrict wp, const double *restrict b,
-                            const double *restrict x, double *restrict y, int in, int out) {
-    int i0 = 0;
-    for (; i0 + 32 <= out; i0 += 32) {
-        const double *c = wp + (size_t)i0 * in;
-        v8d a0, a1, a2, a3;
-        if (b) {
-            memcpy(&a0, b + i0, 64); memcpy(&a1, b + i0 + 8, 64);
-            memcpy(&a2, b + i0 + 16, 64); memcpy(&a3, b + i0 + 24, 64);
-        } else {
-            a0 = a1 = a2 = a3 = (v8d){0};
-        }
-        for (int j = 0; j < in; j++, c += 32) {
-            v8d w0, w1, w2, w3;
-            memcpy(&w0, c, 64); memcpy(&w1, c + 8, 64);
-            memcpy(&w2, c + 16, 64); memcpy(&w3, c + 24, 64);
-            const double xj = x[j];
-            const v8d xv = {xj, xj, xj, xj, xj, xj, xj, xj};
-            a0 += w0 * xv; a1 += w1 * xv; a2 += w2 * xv; a3 += w3 * xv;
-        }
-        memcpy(y + i0, &a0, 64); memcpy(y + i0 + 8, &a1, 64);
-        memcpy(y + i0 + 16, &a2, 64); memcpy(y + i0 + 24, &a3, 64);
-    }
-    for (; i0 + 8 <= out; i0 += 8) {
-        const double *c = wp + (size_t)i0 * in;
-        v8d a0 = {0};
-        if (b) memcpy(&a0, b + i0, 64);
-        for (int j = 0; j < in; j++, c += 8) {
-            v8d w0;
-            memcpy(&w0, c, 64);
-            const double xj = x[j];
-            const v8d xv = {xj, xj, xj, xj, xj, xj, xj, xj};
-            a0 += w0 * xv;
-        }
-        memcpy(y + i0, &a0, 64);
-    }
-    for (; i0 < out; i0++) {
-        const double *c = wp + (size_t)i0 * in;
-        double s = b ? b[i0] : 0.0;
-        for (int j = 0; j < in; j++) s += c[j] * x[j];
-        y[i0] = s;
-    }
-}
-
 /* exp(y) for y in [−41, 0]: y = n ln 2 + r, |r| ≤ ln2/2, e^r by its Taylor series to r¹²
    (truncation < 2e-16), times 2ⁿ built from its exponent bits. Plain arithmetic, so
    the loop around it vectorizes (libm's exp does not). */
@@ -132,107 +64,25 @@ static inline double exp_nonpositive(double y) {
     return p * scale;
 }
 
-/* a = tanh(z) = sign(z)(1 − e)/(1 + e), e = exp(−2|z|) (|z| capped at 20, where tanh is
-   1 in float64); absolute error ≤ ~2e-16 against libm (tests/test_fused_filter.py). NaN
-   stays NaN. */
-KERNEL static void tanh_array(const double *restrict z, double *restrict a, int k) {
-    for (int i = 0; i < k; i++) {
-        double t = fabs(z[i]);
-        t = t < 20.0 ? t : 20.0;
-        const double e = exp_nonpositive(-2.0 * t);
-        a[i] = copysign((1.0 - e) / (1.0 + e), z[i]);
-    }
-    for (int i = 0; i < k; i++)
-        if (z[i] != z[i]) a[i] = z[i];
-}
-
-/* The float32 variants (fuse(..., precision="float32")): 16 lanes per vector, panels of
-   64 outputs (four accumulators), then 16, then 1; half the bytes per weight. */
-typedef float v16f __attribute__((vector_size(64)));
-
-static int panel_width32(int i0, int out) {
-    const int full64 = out / 64 * 64, full16 = full64 + (out - full64) / 16 * 16;
-    return i0 < full64 ? 64 : (i0 < full16 ? 16 : 1);
-}
-
-static void pack_panels32(const double *W, int out, int in, float *packed) {
-    for (int i0 = 0; i0 < out;) {
-        const int P = panel_width32(i0, out);
-        for (int j = 0; j < in; j++)
-            for (int k = 0; k < P; k++)
-                packed[(size_t)i0 * in + (size_t)j * P + k] = (float)W[(size_t)(i0 + k) * in + j];
-        i0 += P;
-    }
-}
-
-KERNEL static void matvec32(const float *restrict wp, const float *restrict b,
-                            const float *restrict x, float *restrict y, int in, int out) {
-    int i0 = 0;
-    for (; i0 + 64 <= out; i0 += 64) {
-        const float *c = wp + (size_t)i0 * in;
-        v16f a0, a1, a2, a3;
-        if (b) {
-            memcpy(&a0, b + i0, 64); memcpy(&a1, b + i0 + 16, 64);
-            memcpy(&a2, b + i0 + 32, 64); memcpy(&a3, b + i0 + 48, 64);
-        } else {
-            a0 = a1 = a2 = a3 = (v16f){0};
-        }
-        for (int j = 0; j < in; j++, c += 64) {
-            v16f w0, w1, w2, w3;
-            memcpy(&w0, c, 64); memcpy(&w1, c + 16, 64);
-            memcpy(&w2, c + 32, 64); memcpy(&w3, c + 48, 64);
-            const float xj = x[j];
-            const v16f xv = {xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj};
-            a0 += w0 * xv; a1 += w1 * xv; a2 += w2 * xv; a3 += w3 * xv;
-        }
-        memcpy(y + i0, &a0, 64); memcpy(y + i0 + 16, &a1, 64);
-        memcpy(y + i0 + 32, &a2, 64); memcpy(y + i0 + 48, &a3, 64);
-    }
-    for (; i0 + 16 <= out; i0 += 16) {
-        const float *c = wp + (size_t)i0 * in;
-        v16f a0 = {0};
-        if (b) memcpy(&a0, b + i0, 64);
-        for (int j = 0; j < in; j++, c += 16) {
-            v16f w0;
-            memcpy(&w0, c, 64);
-            const float xj = x[j];
-            const v16f xv = {xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj, xj};
-            a0 += w0 * xv;
-        }
-        memcpy(y + i0, &a0, 64);
-    }
-    for (; i0 < out; i0++) {
-        const float *c = wp + (size_t)i0 * in;
-        float s = b ? b[i0] : 0.0f;
-        for (int j = 0; j < in; j++) s += c[j] * x[j];
-        y[i0] = s;
-    }
-}
-
-/* tanh of float32 values through the float64 formula (exact to float32 rounding) */
-KERNEL static void tanh_array32(const float *restrict z, float *restrict a, int k) {
-    for (int i = 0; i < k; i++) {
-        double t = fabs((double)z[i]);
-        t = t < 20.0 ? t : 20.0;
-        const double e = exp_nonpositive(-2.0 * t);
-        a[i] = (float)copysign((1.0 - e) / (1.0 + e), (double)z[i]);
-    }
-    for (int i = 0; i < k; i++)
-        if (z[i] != z[i]) a[i] = z[i];
-}
-
 /* -------------------------------------------------------------------- MLPs */
+
+/* One precision's weights: W_l packed for the forward pass (pack_panels), W_lᵀ packed
+   for the backward pass (NULL where no gradient is taken), the biases, and W_L
+   row-major (the backward pass's first rows). */
+#define WEIGHTS_STRUCT(SFX, T)                                                          \
+    typedef struct {                                                                    \
+        T *wt[MAX_LAYERS], *w[MAX_LAYERS], *b[MAX_LAYERS], *row_last;                   \
+    } weights##SFX##_t;
+WEIGHTS_STRUCT(64, double)
+WEIGHTS_STRUCT(32, float)
 
 typedef struct {
     int layers;                 /* Linear layers L */
     int dims[MAX_LAYERS + 1];   /* dims[0] = features, dims[L] = outputs */
     int act;
-    double *wt[MAX_LAYERS]; /* W_l packed for the forward pass (pack_panels) */
-    double *w[MAX_LAYERS];  /* W_lᵀ packed, for the backward pass; NULL if not needed */
-    double *b[MAX_LAYERS];
-    double *row_last; /* W_L row-major: the backward pass's first rows */
-    int f32;          /* float32 storage and arithmetic (the *32 arrays instead) */
-    float *wt32[MAX_LAYERS], *w32[MAX_LAYERS], *b32[MAX_LAYERS], *row_last32;
+    int f32;                    /* float32 storage and arithmetic: p32, else p64 */
+    weights64_t p64;
+    weights32_t p32;
 } mlp_t;
 
 typedef struct {
@@ -247,115 +97,183 @@ typedef struct {
 
 static void mlp_free(mlp_t *net) {
     for (int l = 0; l < net->layers; l++) {
-        free(net->wt[l]);
-        free(net->w[l]);
-        free(net->b[l]);
-        free(net->wt32[l]);
-        free(net->w32[l]);
-        free(net->b32[l]);
+        free(net->p64.wt[l]); free(net->p64.w[l]); free(net->p64.b[l]);
+        free(net->p32.wt[l]); free(net->p32.w[l]); free(net->p32.b[l]);
     }
-    free(net->row_last);
-    free(net->row_last32);
+    free(net->p64.row_last);
+    free(net->p32.row_last);
     memset(net, 0, sizeof(*net));
 }
 
-static void layer_forward(const mlp_t *net, int l, const double *in, double *out) {
-    matvec_t(net->wt[l], net->b[l], in, out, net->dims[l], net->dims[l + 1]);
-}
+/* Everything that depends on the arithmetic type T, written once (the packed kernel,
+   tanh, the forward and backward passes, loading a layer) and instantiated for float64
+   (SFX 64: 8 lanes, panels of 32/8/1 outputs) and float32 (SFX 32: 16 lanes, panels of
+   64/16/1; half the bytes per weight). In float64 every operation is the one numpy's
+   adapters do, up to the order of sums.
 
-/* g_in (dims[l]) = g (dims[l+1]) · W_l = W_lᵀ g: the forward kernel on packed W_lᵀ */
-static void layer_backward(const mlp_t *net, int l, const double *g, double *g_in) {
-    matvec_t(net->w[l], NULL, g, g_in, net->dims[l + 1], net->dims[l]);
-}
-
-/* y (dims[L]) at raw features r; fills D with σ′ per hidden layer when D != NULL.
-   Softplus follows torch's threshold: linear above 20. */
-static void mlp_forward32(const mlp_t *net, const double *r, double *y, derivs_t *D) {
-    float a[MAX_WIDTH], pre[MAX_WIDTH], out[MAX_WIDTH];
-    for (int i = 0; i < net->dims[0]; i++) a[i] = (float)r[i];
-    for (int l = 0; l < net->layers - 1; l++) {
-        const int w = net->dims[l + 1];
-        matvec32(net->wt32[l], net->b32[l], a, pre, net->dims[l], w);
-        if (net->act == ACT_RELU) {
-            for (int i = 0; i < w; i++) a[i] = pre[i] > 0.0f || pre[i] != pre[i] ? pre[i] : 0.0f;
-            if (D) for (int i = 0; i < w; i++) D->d[l][i] = pre[i] > 0.0f ? 1.0 : 0.0;
-        } else if (net->act == ACT_TANH) {
-            tanh_array32(pre, a, w);
-            if (D) for (int i = 0; i < w; i++) D->d[l][i] = 1.0 - (double)a[i] * (double)a[i];
-        } else {
-            for (int i = 0; i < w; i++) {
-                const double z = pre[i];
-                a[i] = z > 20.0 ? (float)z : (float)log1p(exp(z));
-                if (D) D->d[l][i] = z > 20.0 ? 1.0 : 1.0 / (1.0 + exp(-z));
-            }
-        }
+   Panels: a panel of width P starting at output i0 holds its in × P weights contiguously
+   at offset i0·in, column j's P values together; the kernel keeps four LANES-wide
+   accumulators in registers over a 4·LANES panel and streams its weights in order (the
+   whole step's time: bench/fused_precision.py). */
+#define DEFINE_PRECISION(SFX, T, LANES)                                                 \
+    typedef T vec##SFX __attribute__((vector_size(LANES * sizeof(T))));                  \
+                                                                                         \
+    static int panel_width##SFX(int i0, int out) {                                       \
+        const int big = out / (4 * LANES) * (4 * LANES);                                 \
+        const int small = big + (out - big) / LANES * LANES;                             \
+        return i0 < big ? 4 * LANES : (i0 < small ? LANES : 1);                          \
+    }                                                                                    \
+                                                                                         \
+    /* packed[i0·in + j·P + k] = W[i0 + k, j] for W (out × in) row-major */              \
+    static void pack_panels##SFX(const double *W, int out, int in, T *packed) {          \
+        for (int i0 = 0; i0 < out;) {                                                    \
+            const int P = panel_width##SFX(i0, out);                                     \
+            for (int j = 0; j < in; j++)                                                 \
+                for (int k = 0; k < P; k++)                                              \
+                    packed[(size_t)i0 * in + (size_t)j * P + k] =                        \
+                        (T)W[(size_t)(i0 + k) * in + j];                                 \
+            i0 += P;                                                                     \
+        }                                                                                \
+    }                                                                                    \
+                                                                                         \
+    /* y (out) = b + W x, W packed by pack_panels; b may be NULL (zero) */               \
+    KERNEL static void matvec##SFX(const T *restrict wp, const T *restrict b,            \
+                                   const T *restrict x, T *restrict y, int in, int out) {\
+        const size_t V = sizeof(vec##SFX);                                               \
+        int i0 = 0;                                                                      \
+        for (; i0 + 4 * LANES <= out; i0 += 4 * LANES) {                                 \
+            const T *c = wp + (size_t)i0 * in;                                           \
+            vec##SFX a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};                             \
+            if (b) {                                                                     \
+                memcpy(&a0, b + i0, V); memcpy(&a1, b + i0 + LANES, V);                  \
+                memcpy(&a2, b + i0 + 2 * LANES, V); memcpy(&a3, b + i0 + 3 * LANES, V);  \
+            }                                                                            \
+            for (int j = 0; j < in; j++, c += 4 * LANES) {                               \
+                vec##SFX w0, w1, w2, w3;                                                 \
+                memcpy(&w0, c, V); memcpy(&w1, c + LANES, V);                            \
+                memcpy(&w2, c + 2 * LANES, V); memcpy(&w3, c + 3 * LANES, V);            \
+                const vec##SFX xv = x[j] - (vec##SFX){0}; /* broadcast */                \
+                a0 += w0 * xv; a1 += w1 * xv; a2 += w2 * xv; a3 += w3 * xv;              \
+            }                                                                            \
+            memcpy(y + i0, &a0, V); memcpy(y + i0 + LANES, &a1, V);                      \
+            memcpy(y + i0 + 2 * LANES, &a2, V); memcpy(y + i0 + 3 * LANES, &a3, V);      \
+        }                                                                                \
+        for (; i0 + LANES <= out; i0 += LANES) {                                         \
+            const T *c = wp + (size_t)i0 * in;                                           \
+            vec##SFX a0 = {0};                                                           \
+            if (b) memcpy(&a0, b + i0, V);                                               \
+            for (int j = 0; j < in; j++, c += LANES) {                                   \
+                vec##SFX w0;                                                             \
+                memcpy(&w0, c, V);                                                       \
+                a0 += w0 * (x[j] - (vec##SFX){0});                                       \
+            }                                                                            \
+            memcpy(y + i0, &a0, V);                                                      \
+        }                                                                                \
+        for (; i0 < out; i0++) {                                                         \
+            const T *c = wp + (size_t)i0 * in;                                           \
+            T s = b ? b[i0] : (T)0;                                                      \
+            for (int j = 0; j < in; j++) s += c[j] * x[j];                               \
+            y[i0] = s;                                                                   \
+        }                                                                                \
+    }                                                                                    \
+                                                                                         \
+    /* a = tanh(z) = sign(z)(1 − e)/(1 + e), e = exp(−2|z|), in float64 (|z| capped at   \
+       20, where tanh is 1 in float64); absolute error ≤ ~3e-16 against libm; NaN stays  \
+       NaN */                                                                            \
+    KERNEL static void tanh_array##SFX(const T *restrict z, T *restrict a, int k) {     \
+        for (int i = 0; i < k; i++) {                                                    \
+            double t = fabs((double)z[i]);                                               \
+            t = t < 20.0 ? t : 20.0;                                                     \
+            const double e = exp_nonpositive(-2.0 * t);                                  \
+            a[i] = (T)copysign((1.0 - e) / (1.0 + e), (double)z[i]);                     \
+        }                                                                                \
+        for (int i = 0; i < k; i++)                                                      \
+            if (z[i] != z[i]) a[i] = z[i];                                               \
+    }                                                                                    \
+                                                                                         \
+    /* y (dims[L]) at raw features r; σ′ per hidden layer into D when D != NULL. ReLU    \
+       keeps NaN as np.maximum does (the filter's non-finite fallback); Softplus follows  \
+       torch's threshold: linear above 20. */                                            \
+    static void mlp_forward##SFX(const mlp_t *net, const double *r, double *y,           \
+                                 derivs_t *D) {                                          \
+        const weights##SFX##_t *p = &net->p##SFX;                                        \
+        T a[MAX_WIDTH], pre[MAX_WIDTH];                                                  \
+        for (int i = 0; i < net->dims[0]; i++) a[i] = (T)r[i];                           \
+        for (int l = 0; l < net->layers - 1; l++) {                                      \
+            const int w = net->dims[l + 1];                                              \
+            matvec##SFX(p->wt[l], p->b[l], a, pre, net->dims[l], w);                     \
+            if (net->act == ACT_RELU) {                                                  \
+                for (int i = 0; i < w; i++)                                              \
+                    a[i] = pre[i] > 0 || pre[i] != pre[i] ? pre[i] : (T)0;               \
+                if (D) for (int i = 0; i < w; i++) D->d[l][i] = pre[i] > 0 ? 1.0 : 0.0;  \
+            } else if (net->act == ACT_TANH) {                                           \
+                tanh_array##SFX(pre, a, w);                                              \
+                if (D)                                                                   \
+                    for (int i = 0; i < w; i++)                                          \
+                        D->d[l][i] = 1.0 - (double)a[i] * (double)a[i];                  \
+            } else {                                                                     \
+                for (int i = 0; i < w; i++) {                                            \
+                    const double z = pre[i];                                             \
+                    a[i] = z > 20.0 ? (T)z : (T)log1p(exp(z));                           \
+                    if (D) D->d[l][i] = z > 20.0 ? 1.0 : 1.0 / (1.0 + exp(-z));          \
+                }                                                                        \
+            }                                                                            \
+        }                                                                                \
+        const int L = net->layers;                                                       \
+        matvec##SFX(p->wt[L - 1], p->b[L - 1], a, pre, net->dims[L - 1], net->dims[L]);  \
+        for (int i = 0; i < net->dims[L]; i++) y[i] = (double)pre[i];                    \
+    }                                                                                    \
+                                                                                         \
+    /* ∂y_o/∂r (dims[0]) after a forward pass that filled D: g_in = W_lᵀ (σ′ ⊙ g) */     \
+    static void mlp_row_gradient##SFX(const mlp_t *net, const derivs_t *D, int o,        \
+                                      double *g_r) {                                     \
+        const weights##SFX##_t *p = &net->p##SFX;                                        \
+        const int L = net->layers, wl = net->dims[L - 1];                                \
+        T g[MAX_WIDTH], gin[MAX_WIDTH];                                                  \
+        memcpy(g, p->row_last + (size_t)o * wl, sizeof(T) * (size_t)wl);                 \
+        for (int l = L - 2; l >= 0; l--) {                                               \
+            const int w = net->dims[l + 1];                                              \
+            for (int i = 0; i < w; i++) g[i] *= (T)D->d[l][i];                           \
+            matvec##SFX(p->w[l], NULL, g, gin, w, net->dims[l]);                         \
+            memcpy(g, gin, sizeof(T) * (size_t)net->dims[l]);                            \
+        }                                                                                \
+        for (int j = 0; j < net->dims[0]; j++) g_r[j] = (double)g[j];                    \
+    }                                                                                    \
+                                                                                         \
+    /* layer l from W (out × in, row-major), its transpose Wt (or NULL) and bias b;       \
+       -1 when out of memory */                                                          \
+    static int load_layer##SFX(weights##SFX##_t *p, int l, int last, const double *W,    \
+                               const double *Wt, const double *b, int out, int in) {     \
+        const size_t count = (size_t)out * (size_t)in;                                   \
+        p->wt[l] = malloc(sizeof(T) * count);                                            \
+        p->b[l] = malloc(sizeof(T) * (size_t)out);                                       \
+        if (Wt) p->w[l] = malloc(sizeof(T) * count);                                     \
+        if (last) p->row_last = malloc(sizeof(T) * count);                               \
+        if (!p->wt[l] || !p->b[l] || (Wt && !p->w[l]) || (last && !p->row_last))         \
+            return -1;                                                                   \
+        pack_panels##SFX(W, out, in, p->wt[l]);                                          \
+        if (Wt) pack_panels##SFX(Wt, in, out, p->w[l]);                                  \
+        for (int i = 0; i < out; i++) p->b[l][i] = (T)b[i];                              \
+        if (last)                                                                        \
+            for (size_t i = 0; i < count; i++) p->row_last[i] = (T)W[i];                 \
+        return 0;                                                                        \
     }
-    const int L = net->layers;
-    matvec32(net->wt32[L - 1], net->b32[L - 1], a, out, net->dims[L - 1], net->dims[L]);
-    for (int i = 0; i < net->dims[L]; i++) y[i] = out[i];
-}
+
+DEFINE_PRECISION(64, double, 8)
+DEFINE_PRECISION(32, float, 16)
 
 static void mlp_forward(const mlp_t *net, const double *r, double *y, derivs_t *D) {
-    if (net->f32) {
+    if (net->f32)
         mlp_forward32(net, r, y, D);
-        return;
-    }
-    double a[MAX_WIDTH], pre[MAX_WIDTH];
-    const double *cur = r;
-    for (int l = 0; l < net->layers - 1; l++) {
-        const int w = net->dims[l + 1];
-        layer_forward(net, l, cur, pre);
-        if (net->act == ACT_RELU) {
-            /* np.maximum(pre, 0): NaN stays NaN (the filter's non-finite fallback) */
-            for (int i = 0; i < w; i++) a[i] = pre[i] > 0.0 || pre[i] != pre[i] ? pre[i] : 0.0;
-            if (D) for (int i = 0; i < w; i++) D->d[l][i] = pre[i] > 0.0 ? 1.0 : 0.0;
-        } else if (net->act == ACT_TANH) {
-            tanh_array(pre, a, w);
-            if (D) for (int i = 0; i < w; i++) D->d[l][i] = 1.0 - a[i] * a[i];
-        } else {
-            for (int i = 0; i < w; i++) {
-                const double z = pre[i];
-                if (z > 20.0) {
-                    a[i] = z;
-                    if (D) D->d[l][i] = 1.0;
-                } else {
-                    a[i] = log1p(exp(z));
-                    if (D) D->d[l][i] = 1.0 / (1.0 + exp(-z));
-                }
-            }
-        }
-        cur = a;
-    }
-    layer_forward(net, net->layers - 1, cur, y);
+    else
+        mlp_forward64(net, r, y, D);
 }
 
-/* ∂y_o/∂r (dims[0]) after a forward pass that filled D */
 static void mlp_row_gradient(const mlp_t *net, const derivs_t *D, int o, double *g_r) {
-    const int L = net->layers;
-    if (net->f32) {
-        float g32[MAX_WIDTH], gin32[MAX_WIDTH];
-        const int wl = net->dims[L - 1];
-        memcpy(g32, net->row_last32 + (size_t)o * wl, sizeof(float) * (size_t)wl);
-        for (int l = L - 2; l >= 0; l--) {
-            const int w = net->dims[l + 1];
-            for (int i = 0; i < w; i++) g32[i] *= (float)D->d[l][i];
-            matvec32(net->w32[l], NULL, g32, gin32, w, net->dims[l]);
-            memcpy(g32, gin32, sizeof(float) * (size_t)net->dims[l]);
-        }
-        for (int j = 0; j < net->dims[0]; j++) g_r[j] = g32[j];
-        return;
-    }
-    double g[MAX_WIDTH], gin[MAX_WIDTH];
-    const int w_last = net->dims[L - 1];
-    /* row o of the last layer */
-    for (int j = 0; j < w_last; j++) g[j] = net->row_last[(size_t)o * w_last + j];
-    for (int l = L - 2; l >= 0; l--) {
-        const int w = net->dims[l + 1];
-        for (int i = 0; i < w; i++) g[i] *= D->d[l][i];
-        layer_backward(net, l, g, gin);
-        memcpy(g, gin, sizeof(double) * (size_t)net->dims[l]);
-    }
-    memcpy(g_r, g, sizeof(double) * (size_t)net->dims[0]);
+    if (net->f32)
+        mlp_row_gradient32(net, D, o, g_r);
+    else
+        mlp_row_gradient64(net, D, o, g_r);
 }
 
 /* raw features: x[plain], cos x[ang], sin x[ang], then u */
@@ -844,50 +762,29 @@ static int read_mlp(PyObject *spec, mlp_t *net, int backward, int f32, const cha
             goto done;
         }
         net->dims[l + 1] = out;
-        const double *src = (const double *)view.buf;
         const size_t count = (size_t)out * (size_t)in;
-        double *T = backward ? malloc(sizeof(double) * count) : NULL;
-        int nomem = backward && !T;
-        if (T)
-            for (int i = 0; i < out; i++)
-                for (int j = 0; j < in; j++) T[(size_t)j * out + i] = src[(size_t)i * in + j];
-        net->b[l] = malloc(sizeof(double) * (size_t)out);
-        nomem = nomem || !net->b[l];
-        if (f32) {
-            net->wt32[l] = malloc(sizeof(float) * count);
-            net->b32[l] = malloc(sizeof(float) * (size_t)out);
-            if (backward) net->w32[l] = malloc(sizeof(float) * count);
-            if (l == L - 1) net->row_last32 = malloc(sizeof(float) * count);
-            nomem = nomem || !net->wt32[l] || !net->b32[l] || (backward && !net->w32[l]) ||
-                    (l == L - 1 && !net->row_last32);
-            if (!nomem) {
-                pack_panels32(src, out, in, net->wt32[l]);
-                if (backward) pack_panels32(T, in, out, net->w32[l]);
-                if (l == L - 1)
-                    for (size_t i = 0; i < count; i++) net->row_last32[i] = (float)src[i];
-            }
-        } else {
-            net->wt[l] = malloc(sizeof(double) * count);
-            if (backward) net->w[l] = malloc(sizeof(double) * count);
-            if (l == L - 1) net->row_last = malloc(sizeof(double) * count);
-            nomem = nomem || !net->wt[l] || (backward && !net->w[l]) ||
-                    (l == L - 1 && !net->row_last);
-            if (!nomem) {
-                pack_panels(src, out, in, net->wt[l]);
-                if (backward) pack_panels(T, in, out, net->w[l]);
-                if (l == L - 1) memcpy(net->row_last, src, sizeof(double) * count);
-            }
-        }
-        free(T);
-        if (nomem) {
-            PyBuffer_Release(&view);
-            PyErr_NoMemory();
-            goto done;
+        double *Wt = backward ? malloc(sizeof(double) * count) : NULL;
+        double *bias = malloc(sizeof(double) * (size_t)out);
+        int failed = (backward && !Wt) || !bias ? -2 : 0;
+        if (!failed)
+            failed = read_doubles(PySequence_Fast_GET_ITEM(bf, l), bias, out, "bias");
+        if (!failed) {
+            const double *src = (const double *)view.buf;
+            if (Wt)
+                for (int i = 0; i < out; i++)
+                    for (int j = 0; j < in; j++) Wt[(size_t)j * out + i] = src[(size_t)i * in + j];
+            const int last = l == L - 1;
+            failed = f32 ? load_layer32(&net->p32, (int)l, last, src, Wt, bias, out, in)
+                         : load_layer64(&net->p64, (int)l, last, src, Wt, bias, out, in);
+            if (failed) failed = -2;
         }
         PyBuffer_Release(&view);
-        if (read_doubles(PySequence_Fast_GET_ITEM(bf, l), net->b[l], out, "bias") < 0) goto done;
-        if (f32)
-            for (int i = 0; i < out; i++) net->b32[l][i] = (float)net->b[l][i];
+        free(Wt);
+        free(bias);
+        if (failed) {
+            if (failed == -2) PyErr_NoMemory(); /* else read_doubles set the error */
+            goto done;
+        }
     }
     rc = 0;
 done:
