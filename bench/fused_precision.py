@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from learning.fused_filter import fuse, fused_available
-from safefilter.commands.benchmark import build
+from safefilter.experiments.methods import build
 
 
 def main(argv: list[str] | None = None) -> int:

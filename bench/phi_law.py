@@ -1,5 +1,5 @@
 """Does the integral law's feed-forward ∂π_θ/∂x·F make π_θ diverge? Outcome classes of
-the filter with ``TrackingLaw`` (φ = ∂π/∂x·F − K(u − π), DESIGN's default) against
+the filter with ``TrackingLaw`` (φ = ∂π/∂x·F − K(u − π), the default of docs/design.md §1) against
 ``SimpleTrackingLaw`` (φ = −K(u − π)), from the benchmark's starts.
 
 For a trained run folder, both laws drive (a) the oracle's filter (true model,
@@ -25,7 +25,7 @@ from learning.data import atomic_write_json
 from learning.learned_filter import numpy_adapters
 from safefilter.filter import ICBFFilter
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw
-from safefilter.outcomes import classify_outcome, count_outcomes
+from safefilter.experiments.outcomes import classify_outcome, count_outcomes
 from safefilter.simulation import simulate
 
 

@@ -1,6 +1,6 @@
 """Learning: data generation, the three networks, their training and the learned filter.
 
-DESIGN §3: F_θ (neural ODE, one-step RK4 loss), π_θ (imitation of the NMPC
+docs/design.md §3: F_θ (neural ODE, one-step RK4 loss), π_θ (imitation of the NMPC
 expert) and h_θ (neural ICBF with the corrected ICBF loss), with φ from π_θ
 and F_θ, plugged into ``safefilter.ICBFFilter``. Importing this package
 imports torch.

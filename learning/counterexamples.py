@@ -1,4 +1,4 @@
-"""Counterexample-guided refinement of a learned barrier h_θ (DESIGN §7, issue 3).
+"""Counterexample-guided refinement of a learned barrier h_θ (docs/design.md §7, issue 3).
 
 The loop::
 

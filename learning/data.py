@@ -1,6 +1,6 @@
 """Data generation: D_F (random inputs), D_c (expert NMPC) and D_h (labelled samples).
 
-DESIGN §3. Every data set is generated in shards, each from its own seed
+docs/design.md §3. Every data set is generated in shards, each from its own seed
 ``SeedSequence([seed, stream, shard])``, so the result is the same for a seed
 whatever the number of worker processes. Shards are ``.npz`` files written
 atomically (temp file + ``os.replace``) under ``DATA_DIR/shards/NAME/``; a rerun
@@ -295,10 +295,10 @@ def _expert_controller(system: Any, settings: DataSettings) -> Callable[[np.ndar
         nominal = nominal_policy(system)
         return lambda x: np.asarray(nominal(x), dtype=float)
     try:
-        from safefilter.nmpc import NMPC
+        from safefilter.navigation.nmpc import NMPC
     except ImportError as err:
         raise ProblemError(
-            "expert='nmpc' needs safefilter.nmpc (CasADi); install the 'learning' extra, "
+            "expert='nmpc' needs safefilter.navigation.nmpc (CasADi); install the 'learning' extra, "
             "or use a preset with expert='nominal'"
         ) from err
     ctrl = NMPC(

@@ -1,6 +1,6 @@
 """How well can an imitation of the expert do at all? ``python -m learning.expert_ceiling RUN``.
 
-The paper's expert NMPC ignores the input set U (DESIGN §3), and π_θ's output is
+The paper's expert NMPC ignores the input set U (docs/design.md §3), and π_θ's output is
 saturated into U (``TrainSettings.policy_saturation``). This module drives the
 true system from the run's evaluation starts, *without obstacles*, with
 
@@ -101,7 +101,7 @@ def expert_ceiling(run_dir: Path | str, starts: int | None = None, progress: boo
     """The three goal-reaching rows for a trained run folder (see the module docstring)."""
     import torch
 
-    from safefilter.nmpc import NMPC
+    from safefilter.navigation.nmpc import NMPC
 
     run = load_run(run_dir)
     preset = Preset.from_dict(run.config["preset_settings"])

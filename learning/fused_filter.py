@@ -41,7 +41,7 @@ from safefilter.filter import (
 )
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw
 from safefilter.sets import Ball
-from safefilter.supervisor import GoalSwitchingPolicy
+from safefilter.navigation.supervisor import GoalSwitchingPolicy
 from solvers.exceptions import ProblemError
 
 from .fast_inference import NumpyBarrier, NumpyDynamics, NumpyPolicy

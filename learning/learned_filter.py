@@ -19,7 +19,7 @@ import torch
 
 from safefilter.filter import ICBFFilter
 from safefilter.integral_law import TrackingLaw
-from safefilter.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from safefilter.torch_models import TorchBarrier, TorchDynamics, TorchPolicy
 from solvers.exceptions import ProblemError
 
@@ -156,7 +156,7 @@ def numpy_adapters(
 BARRIERS = ("network", "structured")
 
 STRUCTURED_GAMMA = 5.0
-"""γ₀ for the structured barrier (α = 5; DESIGN §4: γ₀ ≥ α, else the state creeps in)."""
+"""γ₀ for the structured barrier (α = 5; docs/design.md §4: γ₀ ≥ α, else the state creeps in)."""
 
 
 def run_barrier(run: LearnedRun, barrier: str = "network") -> Any:

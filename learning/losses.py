@@ -1,4 +1,4 @@
-"""Training losses of the three networks (DESIGN §3).
+"""Training losses of the three networks (docs/design.md §3).
 
 Barrier loss over labelled samples (x_j, u_j, safe_j)::
 

@@ -1,4 +1,4 @@
-"""The three networks of DESIGN §3, each mapping raw tensors to raw outputs.
+"""The three networks of docs/design.md §3, each mapping raw tensors to raw outputs.
 
 - ``DynamicsNet`` F_θ(x (N,n), u (N,m)) -> ẋ (N,n): MLP 4×128, tanh;
 - ``PolicyNet`` π_θ(x (N,n)) -> u (N,m): MLP 2×128, ReLU;

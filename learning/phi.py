@@ -1,4 +1,4 @@
-"""The learned integral law φ(x, u) in torch, batched (DESIGN §1)::
+"""The learned integral law φ(x, u) in torch, batched (docs/design.md §1)::
 
     φ(x, u) = (∂π_θ/∂x)(x) · F_θ(x, u) − K (u − π_θ(x))
 
@@ -43,7 +43,7 @@ class LearnedPhi(nn.Module):
     gain : float
         K > 0 (1/s).
     simple : bool
-        Use the cruder ``φ = −K(u − π(x))`` (DESIGN §1's option).
+        Use the cruder ``φ = −K(u − π(x))`` (docs/design.md §1's option).
     """
 
     def __init__(self, policy: Any, dynamics: Any, gain: float = 10.0, simple: bool = False):

@@ -1,4 +1,4 @@
-"""Named settings of the learning pipeline: ``small`` (tests, demo) and ``paper`` (DESIGN §3).
+"""Named settings of the learning pipeline: ``small`` (tests, demo) and ``paper`` (docs/design.md §3).
 
 A preset is a frozen dataclass of frozen dataclasses; ``get_preset(name)``
 rejects unknown names, and ``Preset.replace`` gives a validated variant::
@@ -32,7 +32,7 @@ def _fraction(name: str, value: float) -> None:
 
 @dataclass(frozen=True)
 class DataSettings:
-    """Sizes and sampling of the three data sets (DESIGN §3)."""
+    """Sizes and sampling of the three data sets (docs/design.md §3)."""
 
     dt: float = 0.1
     """Control and sampling period Δt (s)."""
@@ -56,7 +56,7 @@ class DataSettings:
     expert_extra_steps: int = 5
     """D_c: steps recorded after the goal is reached (teach the policy to stop)."""
     expert: str = "nmpc"
-    """D_c: ``"nmpc"`` (safefilter.nmpc, constraints="expert") or ``"nominal"`` (the
+    """D_c: ``"nmpc"`` (safefilter.navigation.nmpc, constraints="expert") or ``"nominal"`` (the
     system's hand-written go-to-goal law; vehicle only — fast, for tests)."""
     expert_input_set: bool = False
     """D_c: the expert keeps ‖u‖ ≤ r_U (NMPC ``constraints="input"``; obstacles still
@@ -183,7 +183,7 @@ class TrainSettings:
     """Which epoch's h_θ is kept: the lowest validation ``"loss"``, or the highest
     validation sign ``"accuracy"`` (ties by the loss)."""
     barrier_activation: str = "relu"
-    """``"relu"`` (the paper) or ``"softplus"`` (smooth ∂h/∂u); see DESIGN §3."""
+    """``"relu"`` (the paper) or ``"softplus"`` (smooth ∂h/∂u); see docs/design.md §3."""
     barrier_eps: float = 0.01
     """ε, the margin of the ICBF term."""
     barrier_v_max: float = 1.0
@@ -257,7 +257,7 @@ class TrainSettings:
 
 @dataclass(frozen=True)
 class EvalSettings:
-    """Closed-loop evaluation (DESIGN §5) and the filter's constants."""
+    """Closed-loop evaluation (docs/design.md §5) and the filter's constants."""
 
     n_starts: int = 100
     """Seeded initial states, drawn from a stream disjoint from the training draws."""
@@ -272,7 +272,7 @@ class EvalSettings:
     oracle_alpha: float = 5.0
     """α of the analytic oracle's obstacle rows."""
     oracle_gamma: float = 5.0
-    """γ₀ of the analytic oracle (DESIGN §4: γ₀ ≥ α)."""
+    """γ₀ of the analytic oracle (docs/design.md §4: γ₀ ≥ α)."""
     n_rollouts: int = 100
     """Held-out random-input trajectories for F_θ's 10 s rollout error."""
     modes: tuple[str, ...] = ("closed_form", "qp")
@@ -373,7 +373,7 @@ PRESETS: dict[str, Preset] = {
         ),
         evaluation=EvalSettings(n_starts=20, n_rollouts=20),
     ),
-    # DESIGN §3's sizes, except D_h: [choice] 100,000 labelled samples instead of
+    # docs/design.md §3's sizes, except D_h: [choice] 100,000 labelled samples instead of
     # 10,000. Measured on the vehicle (paper loss, same F_θ and π_θ): 10,000 samples
     # give h_θ 97.5% held-out sign accuracy (98.2% after 1,500 epochs: it overfits
     # from epoch ~170), 100,000 give 99.5%, the learning issue's target.

@@ -12,7 +12,7 @@ distillation term towards the ICBF built from the known geometry and the
     h_i = 2(p − c_i)·ṗ_θ(x,u) + α(‖p − c_i‖² − r_i²),   ṗ_θ = position part of F_θ
     h_U = r_U² − ‖u − c_U‖²,                           target = softmin_β(h_1..h_M, h_U)
 
-(DESIGN §4's analytic rows with F_θ in place of F). It applies where the
+(docs/design.md §4's analytic rows with F_θ in place of F). It applies where the
 position derivative depends on u (the vehicle); for systems of higher relative
 degree the target has ∂/∂u = 0 near obstacles and the term is off by default.
 """

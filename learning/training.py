@@ -1,4 +1,4 @@
-"""Training of F_θ, π_θ and h_θ (DESIGN §3): Adam, held-out split, early stopping.
+"""Training of F_θ, π_θ and h_θ (docs/design.md §3): Adam, held-out split, early stopping.
 
 - **F_θ**: one-step RK4 loss ``Σ ‖x_i − Φ_{F_θ}(x_{i−1}, u_{i−1}, Δt)‖²`` over the
   random-input trajectories (``learning.losses.one_step_loss``), in coordinates

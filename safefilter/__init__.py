@@ -26,7 +26,6 @@ from .oracle import oracle_filter
 from .protocols import Barrier, BarrierRows, ClassK, Dynamics, IntegralLaw, Policy
 from .sets import Ball, Box
 from .simulation import Metrics, Trajectory, simulate, trajectory_metrics
-from .supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from .systems import (
     AdaptiveCruiseControl,
     DoubleIntegrator,
@@ -49,12 +48,10 @@ __all__ = [
     "BarrierRows",
     "Box",
     "ClassK",
-    "DeadlockSupervisor",
     "CubicClassK",
     "DoubleIntegrator",
     "Dynamics",
     "FilterResult",
-    "GoalSwitchingPolicy",
     "ICBFFilter",
     "InfeasibleError",
     "IntegralLaw",

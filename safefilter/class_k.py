@@ -14,7 +14,7 @@ __all__ = ["LinearClassK", "CubicClassK", "as_class_k"]
 
 @dataclass(frozen=True)
 class LinearClassK:
-    """``γ(h) = γ₀ h`` with γ₀ > 0 (1/s). The default, γ₀ = 1 (DESIGN §1)."""
+    """``γ(h) = γ₀ h`` with γ₀ > 0 (1/s). The default, γ₀ = 1 (docs/design.md §1)."""
 
     gamma0: float = 1.0
 

@@ -1,4 +1,4 @@
-"""The ICBF safety filter: from (x, u) to a safe next input (DESIGN §1–2).
+"""The ICBF safety filter: from (x, u) to a safe next input (docs/design.md §1–2).
 
 Each step computes the barrier rows at (x, u), forms ``p = (∂h/∂u)ᵀ`` and
 ``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))``, solves::

@@ -1,4 +1,4 @@
-"""The ICBF condition's data p and q (Zinage et al. 2024, §3; DESIGN §1).
+"""The ICBF condition's data p and q (Zinage et al. 2024, §3; docs/design.md §1).
 
 For the augmented state z = (x, u) with ``u̇ = φ(x, u) + v``::
 
@@ -49,7 +49,7 @@ def soft_min(rows: BarrierRows, beta: float) -> BarrierRows:
 
     It lies below every h_i (by at most log(k)/β), so ``h ≥ 0`` still
     implies every ``h_i ≥ 0``. The gradient is ``Σ w_i ∇h_i`` with
-    ``w = softmax(−β h)``. Never compose barriers by product (DESIGN §2).
+    ``w = softmax(−β h)``. Never compose barriers by product (docs/design.md §2).
     """
     h = rows.h
     if h.shape[0] == 1:

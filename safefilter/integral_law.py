@@ -1,4 +1,4 @@
-"""Integral laws φ(x, u) for ``u̇ = φ(x, u) + v`` (DESIGN §1).
+"""Integral laws φ(x, u) for ``u̇ = φ(x, u) + v`` (docs/design.md §1).
 
 ``TrackingLaw`` (the default): ``φ = (∂π/∂x)(x)·F(x,u) − K(u − π(x))``. With
 ``e = u − π(x)`` this gives ``ė = −K e + v``: with v = 0 the input tracks the
@@ -59,7 +59,7 @@ class TrackingLaw:
 
 @dataclass(frozen=True, eq=False)
 class SimpleTrackingLaw:
-    """``φ(x,u) = −K(u − π(x))`` (the cruder option of DESIGN §1)."""
+    """``φ(x,u) = −K(u − π(x))`` (the cruder option of docs/design.md §1)."""
 
     policy: Any
     gain: float = 10.0

@@ -1,6 +1,6 @@
 """The oracle: the ICBF filter with the true model and the system's analytic barrier.
 
-The reference every learned filter is measured against (DESIGN §5), around any
+The reference every learned filter is measured against (docs/design.md §5), around any
 nominal policy (the hand-written go-to-goal law or a learned π_θ).
 """
 

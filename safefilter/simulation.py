@@ -1,4 +1,4 @@
-"""Closed-loop simulation of a controller on a position-goal system (DESIGN §5).
+"""Closed-loop simulation of a controller on a position-goal system (docs/design.md §5).
 
 A controller is any callable ``(x, u) -> (u_next, info)`` — ``ICBFFilter.step``
 fits, and so does an NMPC or a baseline wrapped the same way. The plant is
@@ -42,7 +42,7 @@ class Trajectory:
 
 @dataclass(frozen=True)
 class Metrics:
-    """DESIGN §5's per-trajectory metrics.
+    """docs/design.md §5's per-trajectory metrics.
 
     ``cost`` J = Σ_k x_kᵀQx_k + u_kᵀRu_k up to the goal (or the horizon);
     ``collisions`` steps with a position inside an obstacle; ``input_violations``
@@ -149,7 +149,7 @@ def trajectory_metrics(
     R: Any = 0.1,
     input_tolerance: float = 1e-9,
 ) -> Metrics:
-    """Metrics of one trajectory; Q defaults to I, R to 0.1·I (DESIGN §5)."""
+    """Metrics of one trajectory; Q defaults to I, R to 0.1·I (docs/design.md §5)."""
     n, m = system.state_dim, system.input_dim
     Qm = _weight_matrix("Q", 1.0 if Q is None else Q, n)
     Rm = _weight_matrix("R", R, m)

@@ -10,7 +10,7 @@ Two layers:
   ``ICBFFilter`` without our training code.
 
 torch is imported inside this module only; ``import safefilter`` does not load it.
-With ``p = (∂h/∂u)ᵀ`` and ``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))`` (DESIGN §1).
+With ``p = (∂h/∂u)ᵀ`` and ``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))`` (docs/design.md §1).
 """
 
 from __future__ import annotations

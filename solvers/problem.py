@@ -8,7 +8,7 @@ Decision ``w = (v, s)`` with ``v ∈ R^m`` and one slack per *soft* barrier row:
                 u_lb ≤ u + Δt (φ + v) ≤ u_ub              (input bounds, next step)
                 s ≥ 0
 
-(DESIGN §2; the paper's filter QP is the case k = 1, hard, no bounds.) Both
+(docs/design.md §2; the paper's filter QP is the case k = 1, hard, no bounds.) Both
 kinds of bound are boxes on ``v``; they are intersected into ``lower ≤ v ≤
 upper``. The slack is one-signed, so it only ever loosens a row.
 """
@@ -67,7 +67,7 @@ class ICBFProblem:
         ``"exact"`` (default): soft rows are first solved as hard rows, and the
         penalised QP is solved only when that hard problem is infeasible, so a
         slack is nonzero only when it has to be. ``"penalty"``: the single QP
-        above (DESIGN §2), where a finite ρ always trades a little slack for a
+        above (docs/design.md §2), where a finite ρ always trades a little slack for a
         smaller ‖v‖.
     """
 

@@ -1,4 +1,4 @@
-"""ORCA-MAPF and CADRL baselines (DESIGN §6): geometry, tracking laws, easy closed loops."""
+"""ORCA-MAPF and CADRL baselines (docs/design.md §6): geometry, tracking laws, easy closed loops."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.baselines import (
+from safefilter.navigation.baselines import (
     CADRL,
     ORCAMAPF,
     QuadrotorVelocityTracker,
@@ -180,7 +180,7 @@ def test_missing_orca_package_raises_a_clear_error(monkeypatch: pytest.MonkeyPat
 
 
 def test_missing_cadrl_package_raises_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    from safefilter.baselines import cadrl
+    from safefilter.navigation.baselines import cadrl
 
     cadrl.load_sa_cadrl.cache_clear()
     for name in list(sys.modules):  # also the submodules an earlier test imported
@@ -203,7 +203,7 @@ def test_available_baselines_and_unknown_name() -> None:
 
 def test_import_is_cheap() -> None:
     code = (
-        "import sys, safefilter, safefilter.baselines\n"
+        "import sys, safefilter, safefilter.navigation.baselines\n"
         "heavy = ['torch', 'casadi', 'pyrvo', 'rvo23d', 'extremitypathfinder', 'pathfinding3d',"
         " 'gym', 'gym_collision_avoidance']\n"
         "print([m for m in heavy if m in sys.modules])\n"

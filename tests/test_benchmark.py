@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from safefilter.benchmark import run_method, summarize, write_report
-from safefilter.commands import benchmark as bench_cmd
+from safefilter.experiments.harness import run_method, summarize, write_report
+from safefilter.experiments import methods as bench_cmd
 
 
 def _builder(method, calls):
@@ -75,10 +75,10 @@ def test_summary_cost_ratio_uses_only_starts_both_complete() -> None:
 
 
 def test_missing_baseline_or_run_is_skipped_with_a_message(monkeypatch) -> None:
-    import safefilter.baselines as baselines
+    import safefilter.navigation.baselines as baselines
 
     monkeypatch.setattr(baselines, "available_baselines", lambda: [])
-    keep, skipped = bench_cmd._available(["oracle", "cadrl", "learned-cf"], "/nonexistent")
+    keep, skipped = bench_cmd.available_methods(["oracle", "cadrl", "learned-cf"], "/nonexistent")
     assert keep == ["oracle"]
     assert any("cadrl" in s and "pip install" in s for s in skipped)
     assert any("learned-cf" in s and "safefilter train" in s for s in skipped)

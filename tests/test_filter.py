@@ -257,7 +257,7 @@ def test_closed_loop_analytic_vehicle_20_starts_safe() -> None:
         assert m.min_clearance > 0
         assert np.all(np.isfinite(traj.states))
         total_success += m.success
-    assert total_success >= 8  # the deadlocks of DESIGN §4 cap it; most still arrive
+    assert total_success >= 8  # the deadlocks of docs/design.md §4 cap it; most still arrive
 
 
 def test_closed_loop_regression_against_stored_reference() -> None:

@@ -109,7 +109,7 @@ def test_presets_reject_unknown_names():
         paper.data.n_expert,
         paper.data.n_labelled,
         paper.data.n_labelled_test,
-    ) == (1000, 1000, 100_000, 10_000)  # D_h: 10× DESIGN §3's, see presets.py
+    ) == (1000, 1000, 100_000, 10_000)  # D_h: 10× docs/design.md §3's, see presets.py
     assert paper.data.random_horizon == 10.0 and paper.data.dt == 0.1
     assert type(paper).from_dict(json.loads(json.dumps(paper.as_dict()))) == paper
     # paper-input is the paper preset with the input-set expert, nothing else
@@ -353,9 +353,9 @@ def test_tiny_barrier_training_reaches_95_percent_sign_accuracy():
 @pytest.mark.skipif(importlib.util.find_spec("casadi") is None, reason="casadi missing")
 def test_nmpc_expert_data_reaches_the_goal():
     try:
-        import safefilter.nmpc  # noqa: F401
+        import safefilter.navigation.nmpc  # noqa: F401
     except ImportError:
-        pytest.skip("safefilter.nmpc not available")
+        pytest.skip("safefilter.navigation.nmpc not available")
     settings = TINY.data.__class__(**{**TINY.data.__dict__, "expert": "nmpc"})
     data = expert_trajectories(Vehicle(), 2, settings, rng_for(0, "D_c", 0))
     assert data["reached"].all()
@@ -421,7 +421,7 @@ def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
     assert all((out / f).exists() for f in metrics["figures"])
     assert "success" in pipeline.format_table(metrics)
     # the benchmark's like-for-like oracle: true model and barrier, this run's π_θ
-    from safefilter.commands import benchmark as bench_cmd
+    from safefilter.experiments import methods as bench_cmd
 
     kw = dict(system_name="vehicle", obstacles=None, seed=0, run_dir=str(out), dt=0.1)
     _, step = bench_cmd.build("oracle-pi", **kw)

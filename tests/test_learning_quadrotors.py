@@ -32,7 +32,7 @@ def test_small_pipeline_runs_end_to_end(system: str, tmp_path) -> None:
     n, m = run.system.state_dim, run.system.input_dim
     x, u = torch.zeros(3, n), torch.zeros(3, m)
     assert run.barrier(x, u).shape == (3,) and run.dynamics(x, u).shape == (3, n)
-    # The analytic oracle brakes along the thrust axis only (DESIGN §4), so a collision
+    # The analytic oracle brakes along the thrust axis only (docs/design.md §4), so a collision
     # is possible and is reported, not asserted away; its trajectories stay finite.
     oracle = metrics["closed_loop"]["oracle (true F, analytic h, nominal)"]
     assert oracle["non_finite_trajectories"] == 0 and oracle["starts"] == 20

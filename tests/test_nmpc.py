@@ -13,7 +13,7 @@ from safefilter.systems.quadrotor_pendulum import QuadrotorPendulum
 from solvers.exceptions import SolverNotFoundError
 
 ca = pytest.importorskip("casadi")
-from safefilter.nmpc import NMPC, STATUSES, casadi_dynamics_of  # noqa: E402
+from safefilter.navigation.nmpc import NMPC, STATUSES, casadi_dynamics_of  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""safefilter.outcomes on hand-made trajectories whose class is known, and the benchmark
+"""safefilter.experiments.outcomes on hand-made trajectories whose class is known, and the benchmark
 report's outcome table and failure figure."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safefilter.benchmark import outcomes_markdown, summarize, write_failure_figure
-from safefilter.outcomes import OUTCOMES, classify_outcome, count_outcomes
+from safefilter.experiments.harness import outcomes_markdown, summarize, write_failure_figure
+from safefilter.experiments.outcomes import OUTCOMES, classify_outcome, count_outcomes
 from safefilter.systems.vehicle import Vehicle
 
 DT = 0.1

@@ -75,17 +75,87 @@ ALLOWED = {
 }
 
 
+COMPOSERS = ("safefilter/cli.py", "safefilter/commands/", "safefilter/experiments/")
+"""The CLI and the paper's experiments compose across packages; nothing else does."""
+
+
+def _module_imports(path: Path) -> set[str]:
+    """Every module ``path`` imports, relative imports resolved to absolute names."""
+    tree = ast.parse(path.read_text())
+    package = path.relative_to(ROOT).with_suffix("").parts[:-1]
+    if path.name == "__init__.py":
+        package = path.relative_to(ROOT).parts[:-1]
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = list(package[: len(package) - node.level + 1])
+                module = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                module = node.module or ""
+            names.add(module)
+            names.update(f"{module}.{a.name}" for a in node.names)
+    return names
+
+
 def test_imports_flow_one_way() -> None:
     """solvers ← safefilter ← learning, safefilter ← verification; cli/commands cross."""
     offenders = []
     for pkg in PACKAGES:
         for path in (ROOT / pkg).rglob("*.py"):
             rel = path.relative_to(ROOT).as_posix()
-            if rel == "safefilter/cli.py" or rel.startswith("safefilter/commands/"):
+            if rel.startswith(COMPOSERS):
                 continue
             bad = (_imports(path) & set(PACKAGES)) - ALLOWED[pkg] - {pkg}
             if bad:
                 offenders.append(f"{rel} imports {sorted(bad)}")
+    assert not offenders, offenders
+
+
+LAYERS = (
+    "safefilter.navigation",
+    "safefilter.experiments",
+    "safefilter.commands",
+    "safefilter.cli",
+)
+
+
+def test_filter_core_imports_neither_navigation_nor_experiments_nor_the_cli() -> None:
+    """The core (every safefilter module outside navigation/, experiments/, commands/,
+    cli.py) imports none of those; navigation, learning and verification import neither
+    the experiments nor the CLI."""
+    offenders = []
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            rel = path.relative_to(ROOT).as_posix()
+            module = rel.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+            if module == "learning.commands":
+                continue  # the CLI's datagen / train / simulate
+            own = next((layer for layer in LAYERS if module.startswith(layer)), None)
+            if module.startswith("safefilter") and own is None:
+                forbidden = LAYERS  # the filter core
+            elif own == "safefilter.navigation" or not module.startswith("safefilter"):
+                forbidden = LAYERS[1:]
+            else:
+                continue  # experiments and the CLI compose
+            bad = {
+                name
+                for name in _module_imports(path)
+                if any(name == f or name.startswith(f + ".") for f in forbidden)
+            }
+            if bad:
+                offenders.append(f"{rel} imports {sorted(bad)}")
+    assert not offenders, offenders
+
+
+def test_bench_scripts_import_no_cli_module() -> None:
+    offenders = []
+    for path in (ROOT / "bench").glob("*.py"):
+        for name in _module_imports(path):
+            if name.startswith(("safefilter.cli", "safefilter.commands", "learning.commands")):
+                offenders.append(f"{path.name} imports {name}")
     assert not offenders, offenders
 
 

@@ -227,7 +227,7 @@ def test_barrier_gradients_match_central_differences(system):
             d[j] = eps
             fd = (bar.rows(x, u + d).h - bar.rows(x, u - d).h) / (2 * eps)
             np.testing.assert_allclose(rows.dh_du[:, j], fd, rtol=1e-5, atol=1e-5)
-        # obstacle rows act through the thrust only (DESIGN §4)
+        # obstacle rows act through the thrust only (docs/design.md §4)
         np.testing.assert_array_equal(rows.dh_du[:-1, 1:], 0.0)
         assert np.all(rows.dh_du[:-1, 0] != 0.0)
         # the input row
@@ -341,7 +341,7 @@ def test_registry_rejects_unknown_names_and_bad_counts():
 
 def test_importing_the_systems_loads_neither_casadi_nor_torch():
     code = (
-        "import sys, safefilter, safefilter.systems.registry, safefilter.nmpc; "
+        "import sys, safefilter, safefilter.systems.registry, safefilter.navigation.nmpc; "
         "print('casadi' in sys.modules, 'torch' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

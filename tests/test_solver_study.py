@@ -190,7 +190,7 @@ class _Garbage:
 
 
 def _tiny_sets() -> list[InstanceSet]:
-    from safefilter.harvest import harvest
+    from safefilter.experiments.harvest import harvest
 
     harvested = harvest(
         vehicle_starts=1, double_integrator_starts=1, quadrotor_starts=0, horizon=1.0
@@ -295,7 +295,7 @@ def test_rerun_resumes_from_stored_results(tiny_study):
 # ---------------------------------------------------------------- harvesting
 def test_harvest_plain_row_is_the_filters_soft_min():
     from safefilter import ICBFFilter, TrackingLaw, Vehicle, VehicleGoToGoal
-    from safefilter.harvest import GAMMA, soft_min_row
+    from safefilter.experiments.harvest import GAMMA, soft_min_row
 
     vehicle = Vehicle()
     law = TrackingLaw(VehicleGoToGoal(), vehicle.dynamics)
@@ -312,7 +312,7 @@ def test_harvest_plain_row_is_the_filters_soft_min():
 
 
 def test_harvest_classes_and_counts():
-    from safefilter.harvest import HARVEST_CLASSES, HarvestWarning, harvest
+    from safefilter.experiments.harvest import HARVEST_CLASSES, HarvestWarning, harvest
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

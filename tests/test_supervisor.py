@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from solvers import ProblemError
 
 

@@ -249,7 +249,7 @@ def test_analytic_vehicle_icbf_satisfies_the_definition_and_states_the_bounded_g
     assert report.violations["admissible_input"] == 0
     assert report.violations["finite_values"] == 0
     # The bounded form fails at v_max = 1 where the obstacle rows, whose ∂h/∂δ = 0,
-    # dominate the soft-min while the heading turns towards an obstacle (DESIGN §4):
+    # dominate the soft-min while the heading turns towards an obstacle (docs/design.md §4):
     # a larger correction than 1 is needed there, and a large enough v_max passes.
     assert report.violations["bounded_icbf_condition"] > 0
     assert report.max_correction > 1.0

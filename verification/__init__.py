@@ -6,7 +6,7 @@ label agreement, the ICBF condition ``p = 0 ⇒ q ≤ 0`` on S, its bounded form
 ``q ≤ v_max‖p‖``, QP feasibility under rate and input bounds, and the paper's
 admissible-input statement; it bounds the margin's Lipschitz constant (weight
 norms and an empirical estimate), certifies grid cells, keeps counterexamples and
-writes ``report.json`` / ``report.html`` (DESIGN §7). Importing this package loads
+writes ``report.json`` / ``report.html`` (docs/design.md §7). Importing this package loads
 torch (it is the verifier's array library); ``import safefilter`` does not.
 """
 

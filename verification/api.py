@@ -198,7 +198,7 @@ def system_labels(system: Any) -> Callable[[torch.Tensor, torch.Tensor], np.ndar
     """Ground-truth labels of a safefilter system: safe iff outside every obstacle and u ∈ U.
 
     ``safe(x (N, n), u (N, m)) -> bool (N,)`` with ``system.obstacles.outside(
-    system.position(x))`` and ``system.input_set.contains(u)`` (DESIGN §3: a pair is
+    system.position(x))`` and ``system.input_set.contains(u)`` (docs/design.md §3: a pair is
     safe iff x ∈ S_x and u ∈ U).
     """
 
@@ -283,7 +283,7 @@ def verify_icbf(
         Chunks are not evaluated in parallel threads: ``torch.func.jvp`` (used by the
         tracking φ) keeps global forward-AD state and is not thread-safe.
     v_lb, v_ub, u_lb, u_ub, dt
-        Bounds of ``qp_feasibility`` (DESIGN §2): rate bounds on v (default ±v_max)
+        Bounds of ``qp_feasibility`` (docs/design.md §2): rate bounds on v (default ±v_max)
         and bounds on the next input ``u + Δt(φ + v)`` (need dt, seconds).
     condition_set : {"union", "h", "labels"}
         Where the ICBF checks apply when labels are given (see ``CheckSettings``).

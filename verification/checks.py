@@ -1,4 +1,4 @@
-"""Vectorized torch checks of an ICBF at a batch of points (DESIGN §1, §7).
+"""Vectorized torch checks of an ICBF at a batch of points (docs/design.md §1, §7).
 
 At each point ``z = (x, u)`` the barrier data are (Zinage et al. 2024, Def. 1)::
 
@@ -30,7 +30,7 @@ bounded_icbf_condition (on S)
     Margin ``v_max‖p‖ − q``; violated iff the margin is < 0. It implies
     ``icbf_condition`` whenever ``v_max p_tol`` is below the margin.
 qp_feasibility (on S)
-    The filter QP's hard constraints of DESIGN §2 with one row admit a v::
+    The filter QP's hard constraints of docs/design.md §2 with one row admit a v::
 
         pᵀv ≥ q,   lower ≤ v ≤ upper,
         lower = max(v_lb, (u_lb − u)/Δt − φ),  upper = min(v_ub, (u_ub − u)/Δt − φ)
@@ -347,7 +347,7 @@ def v_bounds(
     bounds: dict[str, np.ndarray],
     dt: float | None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The box ``lower ≤ v ≤ upper`` (N, m) of DESIGN §2 (rate and next-input bounds)."""
+    """The box ``lower ≤ v ≤ upper`` (N, m) of docs/design.md §2 (rate and next-input bounds)."""
     dtype = u.dtype
     lower = torch.as_tensor(bounds["v_lb"], dtype=dtype).expand_as(u).clone()
     upper = torch.as_tensor(bounds["v_ub"], dtype=dtype).expand_as(u).clone()

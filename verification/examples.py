@@ -1,6 +1,6 @@
 """Torch versions of analytic barriers, dynamics and integral laws, for tests and docs.
 
-The vehicle of DESIGN §4 (``x = (X, Y, ψ)`` in m, m, rad; ``u = (v, δ)`` in m/s, rad)::
+The vehicle of docs/design.md §4 (``x = (X, Y, ψ)`` in m, m, rad; ``u = (v, δ)`` in m/s, rad)::
 
     F(x, u) = (v cos ψ, v sin ψ, (v/L) tan δ)
     h_i = 2 (p − c_i)·ṗ + α (‖p − c_i‖² − (r_i + margin)²),  ṗ = v (cos ψ, sin ψ)
@@ -8,7 +8,7 @@ The vehicle of DESIGN §4 (``x = (X, Y, ψ)`` in m, m, rad; ``u = (v, δ)`` in m
     h   = −(1/β) log(Σ_i exp(−β h_i) + exp(−β h_U))        (soft-min, below every row)
 
 and the tracking integral law ``φ = (∂π/∂x) F − K (u − π(x))`` with the
-go-to-goal policy of ``safefilter.systems.VehicleGoToGoal`` (DESIGN §1).
+go-to-goal policy of ``safefilter.systems.VehicleGoToGoal`` (docs/design.md §1).
 These mirror ``safefilter.systems.vehicle`` row by row (a test compares them).
 """
 

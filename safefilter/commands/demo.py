@@ -19,7 +19,7 @@ import numpy as np
 
 from ..filter import ICBFFilter
 from ..integral_law import TrackingLaw
-from ..plotting import plot_trajectories
+from ..experiments.figures import plot_trajectories
 from ..simulation import simulate, trajectory_metrics
 from ..systems import Vehicle, VehicleGoToGoal
 
@@ -107,9 +107,9 @@ def main(argv: list[str] | None = None) -> int:
                 success=[m.success for m in metrics],
                 title=f"Vehicle, analytic ICBF filter (QP), {args.starts} seeded starts",
             )
-    print("Vehicle among 2 obstacles, true model and analytic ICBF (DESIGN §4):")
+    print("Vehicle among 2 obstacles, true model and analytic ICBF (docs/design.md §4):")
     print(format_table(rows))
-    print("Failures to reach the goal are deadlocks in front of an obstacle (DESIGN §4);")
+    print("Failures to reach the goal are deadlocks in front of an obstacle (docs/design.md §4);")
     print("collisions and input-set violations must be 0.")
     if not args.analytic_only:
         try:

@@ -3,7 +3,7 @@
     safefilter solvers [--set {harvested,hard,all}] [--solvers NAME ...]
                        [--repeats R] [--out DIR] [--instances N]
 
-Harvests the filter QPs of seeded closed loops (``safefilter.harvest``; stored
+Harvests the filter QPs of seeded closed loops (``safefilter.experiments.harvest``; stored
 as ``DIR/instances/harvested.npz`` and reused when present), builds the hard
 set (``solvers.study.hard``), runs every installed back-end configuration on
 every instance (``solvers.study.runner``; results under ``DIR/results``, so a
@@ -30,7 +30,7 @@ from solvers.study import (
 )
 from solvers.study.report import summarize
 
-from ..harvest import harvest
+from ..experiments.harvest import harvest
 
 __all__ = ["main", "build_parser"]
 

@@ -7,7 +7,7 @@
 Loads the run with ``learning.checkpoints.load_run``, checks h_θ with F_θ and the
 learned φ over the system's state box and the input set's bounding box, both
 padded (by the run's data-generation pads when run.json records them), with the
-labels of DESIGN §3 (safe iff the position is outside every obstacle and
+labels of docs/design.md §3 (safe iff the position is outside every obstacle and
 u ∈ U), prints a summary and writes report.json / report.html /
 counterexamples.npz to ``--out`` (default ``RUN_DIR/verification``). With
 ``--refine R`` the counterexample loop fine-tunes a copy of h_θ for at most R
@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The command's options."""
     p = argparse.ArgumentParser(
         prog="safefilter verify",
-        description="Sampling-based ICBF verification report of a learned run (DESIGN §7).",
+        description="Sampling-based ICBF verification report of a learned run (docs/design.md §7).",
     )
     p.add_argument("run_dir", type=Path, help="run folder with run.json and models/")
     g = p.add_mutually_exclusive_group()

@@ -3,7 +3,7 @@
 State ``x = (p, v_b, η, ω)`` (12,):
 
 - ``p = (p_x, p_y, p_z)`` inertial position (m), **z up** (Beard uses north-east-down;
-  we flip the vertical axis so that the goal and the starts of DESIGN §4 read naturally);
+  we flip the vertical axis so that the goal and the starts of docs/design.md §4 read naturally);
 - ``v_b = (u, v, w)`` velocity in the body frame (m/s), body axes forward-left-up;
 - ``η = (φ, θ, ψ)`` roll, pitch, yaw (rad), Z-Y-X Euler angles, body-to-inertial
   rotation ``R = R_z(ψ) R_y(θ) R_x(φ)``;
@@ -274,7 +274,7 @@ class Quadrotor:
     def analytic_barrier(
         self, alpha: float | Sequence[float] = 2.0, margin: float = 1e-4
     ) -> HighOrderObstacleBarrier:
-        """The high-order obstacle chain ``h = b₂`` plus the input row (DESIGN §4)."""
+        """The high-order obstacle chain ``h = b₂`` plus the input row (docs/design.md §4)."""
         return HighOrderObstacleBarrier(self, alpha=alpha, margin=margin)
 
     def nominal(self, **gains: float) -> QuadrotorGoToGoal:
@@ -290,7 +290,7 @@ class Quadrotor:
 class HighOrderObstacleBarrier:
     """Analytic ICBF rows for a system whose position is the first d states (h ≥ 0 safe).
 
-    For each obstacle (c_i, r_i) the chain of DESIGN §4::
+    For each obstacle (c_i, r_i) the chain of docs/design.md §4::
 
         b₀ = ‖p − c_i‖² − (r_i + margin)²,    b_{k+1} = (∂b_k/∂x) F(x, u) + α_k b_k
 

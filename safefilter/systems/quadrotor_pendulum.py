@@ -221,7 +221,7 @@ class QuadrotorPendulum:
         self, alpha: float | Sequence[float] = 2.0, margin: float = 1e-4
     ) -> HighOrderObstacleBarrier:
         """High-order obstacle chain on the airframe position (h = b₂, thrust only) plus
-        the input row (DESIGN §4)."""
+        the input row (docs/design.md §4)."""
         return HighOrderObstacleBarrier(self, alpha=alpha, margin=margin)
 
     def nominal(self, **gains: float) -> QuadrotorGoToGoal:

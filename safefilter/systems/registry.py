@@ -1,4 +1,4 @@
-"""Build the benchmark systems by name, with DESIGN §4's default obstacle layouts.
+"""Build the benchmark systems by name, with docs/design.md §4's default obstacle layouts.
 
 ``make_system("vehicle")`` is the vehicle among the two paper obstacles;
 ``make_system("quadrotor")`` and ``make_system("quadrotor_pendulum")`` place three seeded
@@ -63,7 +63,7 @@ def make_system(name: str, obstacles: int | None = None, seed: int = 0) -> Any:
     ----------
     name : one of SYSTEM_NAMES
     obstacles : int or None
-        None: DESIGN §4's default (vehicle: the two paper circles; quadrotor and
+        None: docs/design.md §4's default (vehicle: the two paper circles; quadrotor and
         quadrotor_pendulum: 3 random spheres; double integrator: its one circle).
         An int M ≥ 0: M non-overlapping random balls in [0.15, 0.85]^d, clear of the goal.
     seed : int

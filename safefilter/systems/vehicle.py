@@ -1,4 +1,4 @@
-"""The non-control-affine kinematic vehicle of DESIGN §4 and its analytic ICBF.
+"""The non-control-affine kinematic vehicle of docs/design.md §4 and its analytic ICBF.
 
 State ``x = (X, Y, ψ)`` (m, m, rad), input ``u = (v, δ)`` (m/s, rad)::
 
@@ -80,7 +80,7 @@ class Vehicle:
         return Box([-0.2, -0.2, -math.pi], [1.2, 1.2, math.pi])
 
     def analytic_barrier(self, alpha: float = 5.0, margin: float = 1e-4) -> VehicleBarrier:
-        """Obstacle rows and the input-ball row (DESIGN §4)."""
+        """Obstacle rows and the input-ball row (docs/design.md §4)."""
         return VehicleBarrier(self, alpha=alpha, margin=margin)
 
     def nominal(self) -> VehicleGoToGoal:
@@ -110,7 +110,7 @@ class VehicleBarrier:
         h_i = 2(p − c_i)·ṗ(x,u) + α(‖p − c_i‖² − (r_i + margin)²),  ṗ = v(cos ψ, sin ψ)
         h_U = r_U² − ‖u‖²
 
-    ``∂h_i/∂δ = 0``: obstacle rows can only act through the speed (DESIGN §4).
+    ``∂h_i/∂δ = 0``: obstacle rows can only act through the speed (docs/design.md §4).
     """
 
     vehicle: Vehicle
@@ -173,7 +173,7 @@ class VehicleGoToGoal:
     A car-like vehicle cannot turn without moving (ψ̇ ∝ v), and no continuous
     static feedback brings it to a point from every heading (Brockett's
     condition): with the goal abeam and closer than the turning radius this
-    law stalls. ``safefilter.supervisor.DeadlockSupervisor`` detects such stalls
+    law stalls. ``safefilter.navigation.supervisor.DeadlockSupervisor`` detects such stalls
     and steers out of them.
     """
 

@@ -1,7 +1,7 @@
 """The solver comparison study: instance sets, references, the runner and the report.
 
 Every installed QP back-end is run on the filter QPs that closed loops actually
-produce (harvested by ``safefilter.harvest``) and on a seeded set of
+produce (harvested by ``safefilter.experiments.harvest``) and on a seeded set of
 deliberately hard instances (``solvers.study.hard``). Each solve is compared
 with a high-accuracy reference (``solvers.study.reference``), and the report
 (``solvers.study.report``) gives success rates, status counts, accuracy and

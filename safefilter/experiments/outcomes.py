@@ -10,7 +10,7 @@ benchmark record can be classified again)::
                 (a model error: the learned model or policy drove it away)
     deadlock    not moving at T (path length over the last ``window`` s below
                 ``still`` m) with an obstacle within ``near`` m: the min-norm filter
-                holds it in front of the obstacle (DESIGN §4)
+                holds it in front of the obstacle (docs/design.md §4)
     stall       not moving at T, no obstacle near: the nominal itself stopped short
                 of the goal (e.g. a car-like nominal beside the goal, Brockett)
     time-out    still moving at T
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .systems.base import position_index
+from safefilter.systems.base import position_index
 
 __all__ = ["OUTCOMES", "classify_outcome", "count_outcomes"]
 

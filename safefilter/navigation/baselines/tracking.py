@@ -2,7 +2,7 @@
 
 ORCA and CADRL both plan for a holonomic point agent: they return a velocity
 command ``w`` (m/s, inertial frame). To score every method's cost on the same
-model (DESIGN §6), that command is mapped onto the system's own inputs by one of
+model (docs/design.md §6), that command is mapped onto the system's own inputs by one of
 the laws below, and the result is always inside the input set U.
 
 Vehicle (``x = (X, Y, ψ)``, ``u = (v, δ)``, U = {‖u‖ ≤ r_U})::
@@ -49,7 +49,7 @@ import numpy as np
 
 from solvers.exceptions import ProblemError, SolverNotFoundError
 
-from ..systems.quadrotor import INNER_LOOP_GAINS, attitude_inputs
+from safefilter.systems.quadrotor import INNER_LOOP_GAINS, attitude_inputs
 
 __all__ = [
     "BaselineInfo",

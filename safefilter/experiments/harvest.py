@@ -12,7 +12,7 @@ back-end, γ(h) = 5h) are run on
 
 At every step, from the step's ``FilterResult`` (p (k, m), q (k,), φ (m,),
 h (k,)) and the input u (m,) it was computed at, four instances are built
-(DESIGN §2), in this order:
+(docs/design.md §2), in this order:
 
 ``plain``
     The paper's QP: one hard row, the soft-min ``h = −(1/β) log Σ exp(−β h_i)``
@@ -44,9 +44,9 @@ from solvers import ICBFProblem
 from solvers.exceptions import ProblemError
 from solvers.study.instances import InstanceSet
 
-from .filter import FilterResult, ICBFFilter
-from .integral_law import TrackingLaw
-from .simulation import simulate
+from safefilter.filter import FilterResult, ICBFFilter
+from safefilter.integral_law import TrackingLaw
+from safefilter.simulation import simulate
 
 __all__ = ["HARVEST_CLASSES", "HarvestWarning", "PDPolicy", "harvest", "soft_min_row", "variants"]
 
@@ -185,7 +185,7 @@ class _Run:
 
 def _quadrotor_run(count: int, rng: np.random.Generator, notes: list[str]) -> _Run | None:
     try:
-        from .systems.registry import make_system  # type: ignore[import-not-found]
+        from safefilter.systems.registry import make_system  # type: ignore[import-not-found]
     except ImportError as exc:
         msg = f"quadrotor_pendulum skipped: safefilter.systems.registry is not available ({exc})"
         warnings.warn(msg, HarvestWarning, stacklevel=3)
@@ -242,7 +242,7 @@ def harvest(
     InstanceSet named ``"harvested"`` with labels in ``HARVEST_CLASSES``; its
     ``meta`` records the seeds, counts, the harvest time (s) and notes.
     """
-    from .systems import DoubleIntegrator, Vehicle, VehicleGoToGoal
+    from safefilter.systems import DoubleIntegrator, Vehicle, VehicleGoToGoal
 
     for name, value in (
         ("vehicle_starts", vehicle_starts),
@@ -316,7 +316,7 @@ def harvest(
                 progress(f"{run.name} run {j}: {len(records)} steps, {len(problems)} instances")
     elapsed = time.perf_counter() - start
     meta = {
-        "generator": "safefilter.harvest.harvest",
+        "generator": "safefilter.experiments.harvest.harvest",
         "seed": seed,
         "dt": dt,
         "horizon": horizon,

@@ -1,7 +1,7 @@
 """ORCA-MAPF baseline: a global shortest path tracked by ORCA, then mapped onto the inputs.
 
 The paper (Zinage et al., L4DC 2024, Tables 1–2) compares against ORCA-MAPF; here it is
-built from real packages (DESIGN §6):
+built from real packages (docs/design.md §6):
 
 1. **Global path**, planned once per trajectory (and again when the state jumps, i.e. a
    new episode starts). 2-D: a visibility-graph shortest path (``extremitypathfinder``)
@@ -14,7 +14,7 @@ built from real packages (DESIGN §6):
    leg — into a collision-free velocity. 2-D: ``pyrvo`` (RVO2) with each circle as a
    **counter-clockwise** circumscribing polygon (RVO2 reads a clockwise polygon as an
    inverted obstacle). 3-D: ``rvo23d`` (jt-pyrvo23d) with each sphere as a static agent.
-3. A **tracking law** (:mod:`safefilter.baselines.tracking`) maps that velocity onto the
+3. A **tracking law** (:mod:`safefilter.navigation.baselines.tracking`) maps that velocity onto the
    system's inputs, inside U.
 
 Differences from the paper's setting: ORCA assumes a holonomic disc agent; here the

@@ -1,8 +1,8 @@
-"""The benchmark harness of DESIGN §5: same starts and layout for every method,
+"""The benchmark harness of docs/design.md §5: same starts and layout for every method,
 per-start records (so a rerun resumes), a paper-style table, a CSV and figures.
 
 Methods are built by a picklable ``builder(method) -> controller`` so that the
-starts can run over local processes. Each record holds DESIGN §5's metrics of
+starts can run over local processes. Each record holds docs/design.md §5's metrics of
 one (method, start) and the planar positions for the trajectory figure.
 """
 
@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from .outcomes import OUTCOMES, classify_outcome, count_outcomes
-from .simulation import simulate, trajectory_metrics
-from .systems.base import position_index
+from safefilter.simulation import simulate, trajectory_metrics
+from safefilter.systems.base import position_index
 
 __all__ = [
     "PAPER_TABLES",
@@ -266,7 +266,7 @@ def to_markdown(
 
 def outcomes_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """One row per method: how many trajectories ended in each class of
-    ``safefilter.outcomes`` (collision first: a collision that later reaches the goal
+    ``safefilter.experiments.outcomes`` (collision first: a collision that later reaches the goal
     counts as a collision)."""
     extra = sorted({k for r in rows for k in r.get("outcomes", {})} - set(OUTCOMES))
     names = [*OUTCOMES, *extra]
@@ -310,7 +310,7 @@ def write_figures(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plotting import save_figure
+    from .figures import save_figure
 
     paths = []
     fig, ax = plt.subplots(figsize=(6.5, 6))
@@ -385,7 +385,7 @@ def write_failure_figure(
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from .plotting import save_figure
+    from .figures import save_figure
 
     methods = list(failed)[:max_methods]
     cols = min(3, len(methods))
@@ -440,7 +440,7 @@ def write_report(
         "",
         to_markdown(rows, system.name, reference, paper_names),
         "",
-        "Outcome of every trajectory (`safefilter.outcomes`: deadlock = stopped with an "
+        "Outcome of every trajectory (`safefilter.experiments.outcomes`: deadlock = stopped with an "
         "obstacle within 0.1 m; stall = stopped elsewhere; time-out = still moving at T; "
         "diverged = left the state box by 0.5 m or non-finite):",
         "",

@@ -1,6 +1,6 @@
 """Nonlinear MPC with CasADi: the expert (goal cost only) and the constrained baseline.
 
-At each step, from the measured state x̂, the controller solves (DESIGN §3, §5)::
+At each step, from the measured state x̂, the controller solves (docs/design.md §3, §5)::
 
     minimize    Σ_{k=0}^{N-1} (x_k − x_g)ᵀQ(x_k − x_g) + u_kᵀRu_k  +  w_N (x_N − x_g)ᵀQ(x_N − x_g)
     over        x_0..x_N, u_0..u_{N-1}
@@ -124,7 +124,7 @@ def casadi_dynamics_of(system: Any) -> Callable[[Any, Any], Any]:
 
 def default_state_weights(system: Any) -> np.ndarray:
     """The default stage weight Q (n, n): ``system.nmpc_state_weights`` if the system defines
-    it, else I, except for the vehicle, whose heading DESIGN §4 leaves free: diag(1, 1, 0).
+    it, else I, except for the vehicle, whose heading docs/design.md §4 leaves free: diag(1, 1, 0).
 
     With Q = I the vehicle's NMPC stalls beside the goal (e.g. 0.12 m to the side, heading
     0): it cannot slide sideways, and a horizon of 2 s sees no cheaper manoeuvre.
@@ -171,7 +171,7 @@ class NMPC:
         w_N ≥ 0.
     Q, R : float, (n,) / (m,) diagonal, or matrix
         Stage weights; default ``default_state_weights(system)`` (I, but no weight on the
-        vehicle's heading, which DESIGN §4 leaves free) and 0.1·I (DESIGN §5).
+        vehicle's heading, which docs/design.md §4 leaves free) and 0.1·I (docs/design.md §5).
     obstacle_margin : float
         Added to each obstacle radius in the baseline's constraints (m), so that the
         solver's own tolerance cannot leave a plan touching an obstacle; default 1e-4.

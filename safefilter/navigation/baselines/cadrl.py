@@ -11,13 +11,13 @@ are (no tensorflow, no download). Each step:
    the range the network was trained on (agent radii about 0.35 m, speeds about 1 m/s).
 2. The robot is the host agent (radius ``agent_radius``, goal the system's goal); each
    obstacle is a static agent at its centre, of its radius, with zero velocity and a
-   tiny preferred speed (``obstacle_pref_speed``), as DESIGN §6 asks. CADRL sees at most
+   tiny preferred speed (``obstacle_pref_speed``), as docs/design.md §6 asks. CADRL sees at most
    three other agents: the three nearest obstacles.
 3. ``NN_navigation_value.find_next_action`` picks the (speed, heading) action of highest
    value; mapped back, it is the velocity command, slowed on the last stretch as
    ``goal_gain · ‖p − goal‖`` (CADRL stops by switching itself off at the goal, which the
    plant does not do).
-4. The tracking law of :mod:`safefilter.baselines.tracking` maps the command to inputs.
+4. The tracking law of :mod:`safefilter.navigation.baselines.tracking` maps the command to inputs.
 
 In 3-D CADRL is planar: it plans in (X, Y) with every sphere whose altitude band
 ``|z − c_z| < r + vertical_margin`` contains the robot seen as a circle of radius

@@ -1,4 +1,4 @@
-"""A deadlock supervisor above the filter, for position-goal systems (DESIGN §4).
+"""A deadlock supervisor above the filter, for position-goal systems (docs/design.md §4).
 
 A min-norm filter with a myopic nominal stalls in front of an obstacle: for
 the vehicle the obstacle rows have ``∂h/∂δ = 0``, so the filter can only brake,
@@ -37,7 +37,7 @@ nominal's goal to an escape subgoal for a while:
     with the supervisor 84 → 98/100 with scales (1, 2) over (1,); 2 alone gave 95, and
     79 for the oracle with the hand-written nominal, which the near reach serves);
   - ``"ccw"`` or ``"cw"`` always turn the same way by ``angle``, a roundabout rule;
-    ``"away"`` turns away from the nearest obstacle (DESIGN's prototype: 135° for
+    ``"away"`` turns away from the nearest obstacle (the prototype of docs/design.md §4: 135° for
     20 steps); ``"look-ahead"`` scores both sides by a straight-line look-ahead
     (clear segment to the subgoal, path length to the goal) and keeps the first
     choice per obstacle.
@@ -69,8 +69,8 @@ import numpy as np
 
 from solvers.exceptions import ProblemError
 
-from .integrators import rk4_step
-from .systems.base import position_index
+from safefilter.integrators import rk4_step
+from safefilter.systems.base import position_index
 
 __all__ = [
     "GoalSwitchingPolicy",
@@ -182,7 +182,7 @@ class GoalSwitchingPolicy:
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """∂π/∂x of the current policy."""
-        from .integral_law import policy_jacobian
+        from safefilter.integral_law import policy_jacobian
 
         if self._replace:
             return policy_jacobian(self.current, x)
