@@ -23,9 +23,9 @@ import numpy as np
 from learning.checkpoints import load_run
 from learning.data import atomic_write_json
 from learning.learned_filter import numpy_adapters
+from safefilter.experiments.outcomes import classify_outcome, count_outcomes
 from safefilter.filter import ICBFFilter
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw
-from safefilter.experiments.outcomes import classify_outcome, count_outcomes
 from safefilter.simulation import simulate
 
 

@@ -2,7 +2,8 @@
 
 The oracle filter (true model, analytic ICBF rows, QP, the benchmark's settings)
 with the go-to-goal nominal, from ``--starts`` seeded starts among the two
-the default obstacles (docs/design.md §4): the plain filter, then the supervisor with each escape rule of
+the default obstacles (docs/design.md §4): the plain filter, then the supervisor with
+each escape rule of
 ``safefilter.navigation.supervisor.SIDES``. Per row: success, collisions, input-set
 violations, escapes per trajectory and controller time per trajectory (all
 methods in one run on the same starts: compare the ratios).
@@ -23,8 +24,8 @@ from typing import Any
 import numpy as np
 
 import safefilter as sf
-from safefilter.oracle import oracle_filter
 from safefilter.navigation.supervisor import SIDES, DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.oracle import oracle_filter
 
 try:
     from tqdm import tqdm

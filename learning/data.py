@@ -298,7 +298,8 @@ def _expert_controller(system: Any, settings: DataSettings) -> Callable[[np.ndar
         from safefilter.navigation.nmpc import NMPC
     except ImportError as err:
         raise ProblemError(
-            "expert='nmpc' needs safefilter.navigation.nmpc (CasADi); install the 'learning' extra, "
+            "expert='nmpc' needs safefilter.navigation.nmpc (CasADi); install the 'learning' "
+            "extra, "
             "or use a preset with expert='nominal'"
         ) from err
     ctrl = NMPC(

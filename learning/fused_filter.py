@@ -40,8 +40,8 @@ from safefilter.filter import (
     non_finite_solution,
 )
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw
-from safefilter.sets import Ball
 from safefilter.navigation.supervisor import GoalSwitchingPolicy
+from safefilter.sets import Ball
 from solvers.exceptions import ProblemError
 
 from .fast_inference import NumpyBarrier, NumpyDynamics, NumpyPolicy

@@ -23,9 +23,9 @@ import numpy as np
 import torch
 
 from safefilter.filter import ICBFFilter
+from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from safefilter.oracle import oracle_filter
 from safefilter.simulation import simulate, trajectory_metrics
-from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from safefilter.torch_models import TorchPolicy
 from solvers.exceptions import ProblemError
 
@@ -204,7 +204,8 @@ def evaluate_controllers(
         makers["oracle (true F, analytic h, nominal)"] = lambda: _oracle(system, nominal, preset)
     except Exception:  # a system without a hand-written nominal law
         nominal = None
-    # the deadlock supervisor (safefilter.navigation.supervisor) over the learned filter and the oracle
+    # the deadlock supervisor (safefilter.navigation.supervisor) over the learned filter
+    # and the oracle
     makers["learned (closed_form) + supervisor"] = lambda: supervised_filter_from_run(run)
     if nominal is not None:
         makers["oracle (true F, analytic h, nominal) + supervisor"] = lambda: _supervised_oracle(

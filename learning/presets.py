@@ -1,4 +1,5 @@
-"""Named settings of the learning pipeline: ``small`` (tests, demo) and ``paper`` (docs/design.md §3).
+"""Named settings of the learning pipeline: ``small`` (tests, demo) and ``paper``
+(docs/design.md §3).
 
 A preset is a frozen dataclass of frozen dataclasses; ``get_preset(name)``
 rejects unknown names, and ``Preset.replace`` gives a validated variant::

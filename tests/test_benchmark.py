@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from safefilter.experiments.harness import run_method, summarize, write_report
 from safefilter.experiments import methods as bench_cmd
+from safefilter.experiments.harness import run_method, summarize, write_report
 
 
 def _builder(method, calls):

@@ -24,9 +24,9 @@ from learning.shaping import StructuredBarrier  # noqa: E402
 from safefilter.class_k import CubicClassK  # noqa: E402
 from safefilter.filter import ICBFFilter  # noqa: E402
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw  # noqa: E402
+from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy  # noqa: E402
 from safefilter.sets import Ball  # noqa: E402
 from safefilter.simulation import simulate  # noqa: E402
-from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy  # noqa: E402
 from solvers.exceptions import ProblemError  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not fused_available(), reason="learning._fused_step not built")

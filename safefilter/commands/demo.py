@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from ..experiments.figures import plot_trajectories
 from ..filter import ICBFFilter
 from ..integral_law import TrackingLaw
-from ..experiments.figures import plot_trajectories
 from ..simulation import simulate, trajectory_metrics
 from ..systems import Vehicle, VehicleGoToGoal
 

@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from .outcomes import OUTCOMES, classify_outcome, count_outcomes
 from safefilter.simulation import simulate, trajectory_metrics
 from safefilter.systems.base import position_index
+
+from .outcomes import OUTCOMES, classify_outcome, count_outcomes
 
 __all__ = [
     "PAPER_TABLES",
@@ -440,7 +441,8 @@ def write_report(
         "",
         to_markdown(rows, system.name, reference, paper_names),
         "",
-        "Outcome of every trajectory (`safefilter.experiments.outcomes`: deadlock = stopped with an "
+        "Outcome of every trajectory (`safefilter.experiments.outcomes`: deadlock = stopped "
+        "with an "
         "obstacle within 0.1 m; stall = stopped elsewhere; time-out = still moving at T; "
         "diverged = left the state box by 0.5 m or non-finite):",
         "",

@@ -40,13 +40,12 @@ from typing import Any
 
 import numpy as np
 
-from solvers import ICBFProblem
-from solvers.exceptions import ProblemError
-from solvers.study.instances import InstanceSet
-
 from safefilter.filter import FilterResult, ICBFFilter
 from safefilter.integral_law import TrackingLaw
 from safefilter.simulation import simulate
+from solvers import ICBFProblem
+from solvers.exceptions import ProblemError
+from solvers.study.instances import InstanceSet
 
 __all__ = ["HARVEST_CLASSES", "HarvestWarning", "PDPolicy", "harvest", "soft_min_row", "variants"]
 

@@ -67,10 +67,9 @@ from typing import Any
 
 import numpy as np
 
-from solvers.exceptions import ProblemError
-
 from safefilter.integrators import rk4_step
 from safefilter.systems.base import position_index
+from solvers.exceptions import ProblemError
 
 __all__ = [
     "GoalSwitchingPolicy",

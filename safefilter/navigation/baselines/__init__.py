@@ -1,4 +1,5 @@
-"""Multi-agent navigation baselines of the paper's Tables 1–2, from real packages (docs/design.md §6).
+"""Multi-agent navigation baselines of the paper's Tables 1–2, from real packages
+(docs/design.md §6).
 
 - :class:`ORCAMAPF` — a global shortest path (``extremitypathfinder`` visibility graph in
   2-D, ``pathfinding3d`` grid A* in 3-D) tracked by ORCA (``pyrvo``/RVO2 in 2-D,

@@ -47,9 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from solvers.exceptions import ProblemError, SolverNotFoundError
-
 from safefilter.systems.quadrotor import INNER_LOOP_GAINS, attitude_inputs
+from solvers.exceptions import ProblemError, SolverNotFoundError
 
 __all__ = [
     "BaselineInfo",
