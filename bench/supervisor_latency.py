@@ -1,5 +1,5 @@
 """Per-call latency of the supervised learned filter, with its rollout search in one call
-or spread over several (``DeadlockSupervisor(rollouts_per_call=...)``).
+or spread over several (``EscapeRule(rollouts_per_call=...)``).
 
 The supervisor's default runs every escape candidate's rollout in the call that
 detects a stall: a latency spike. ``rollouts_per_call = k`` runs k per call and starts
@@ -21,19 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 import learning
 import safefilter as sf
-from learning.data import atomic_write_json
-from solvers.study.instances import atomic_write_bytes
-
-try:
-    from tqdm import tqdm
-except ImportError:  # pragma: no cover - tqdm ships with the plot extra
-
-    def tqdm(x, **_):  # type: ignore[no-redef]
-        return x
-
+from safefilter.navigation.supervisor import EscapeRule
+from solvers.atomic_io import atomic_write_bytes, atomic_write_json
 
 SETTINGS: tuple[int | None, ...] = (None, 2, 1)
 """``rollouts_per_call`` values compared (None: the whole search in one call)."""
@@ -41,9 +34,7 @@ SETTINGS: tuple[int | None, ...] = (None, 2, 1)
 
 def measure(run: Any, starts: np.ndarray, per_call: int | None) -> dict:
     """Success and per-call controller times (s) of the supervised learned filter."""
-    sup = learning.supervised_filter_from_run(
-        run, supervisor_options={"rollouts_per_call": per_call}
-    )
+    sup = learning.supervised_filter_from_run(run, escape=EscapeRule(rollouts_per_call=per_call))
     system = run.system
     times: list[np.ndarray] = []
     success = 0

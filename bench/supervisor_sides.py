@@ -4,7 +4,8 @@ The oracle filter (true model, analytic ICBF rows, QP, the benchmark's settings)
 with the go-to-goal nominal, from ``--starts`` seeded starts among the two
 the default obstacles (docs/design.md §4): the plain filter, then the supervisor with
 each escape rule of
-``safefilter.navigation.supervisor.SIDES``. Per row: success, collisions, input-set
+``safefilter.navigation.escape.SIDES`` (``EscapeRule(side=...)``, its other fields
+the defaults). Per row: success, collisions, input-set
 violations, escapes per trajectory and controller time per trajectory (all
 methods in one run on the same starts: compare the ratios).
 
@@ -16,30 +17,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 import safefilter as sf
-from safefilter.navigation.supervisor import SIDES, DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.navigation.supervisor import (
+    SIDES,
+    DeadlockSupervisor,
+    EscapeRule,
+    GoalSwitchingPolicy,
+)
 from safefilter.oracle import oracle_filter
-
-try:
-    from tqdm import tqdm
-except ImportError:  # pragma: no cover - tqdm ships with the plot extra
-
-    def tqdm(x, **_):  # type: ignore[no-redef]
-        return x
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+from solvers.atomic_io import atomic_write_text
 
 
 def run_row(side: str | None, starts: np.ndarray, dt: float = 0.1) -> dict[str, Any]:
@@ -47,7 +39,11 @@ def run_row(side: str | None, starts: np.ndarray, dt: float = 0.1) -> dict[str, 
     veh = sf.Vehicle()
     policy = GoalSwitchingPolicy(veh.nominal())
     filt = oracle_filter(veh, policy, dt=dt, gamma=5.0)
-    sup = None if side is None else DeadlockSupervisor(veh, filt, policy, dt=dt, side=side)
+    sup = (
+        None
+        if side is None
+        else DeadlockSupervisor(veh, filt, policy, dt=dt, escape=EscapeRule(side=side))
+    )
     ok = coll = viol = escapes = 0
     times = []
     for x0 in tqdm(starts, desc=side or "plain", leave=False):
@@ -100,8 +96,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['controller_s_per_trajectory'] / base:.1f} |"
         )
     md = "\n".join(lines) + "\n"
-    _atomic_write(args.out / "supervisor_sides.md", md)
-    _atomic_write(args.out / "supervisor_sides.json", json.dumps(rows, indent=2))
+    atomic_write_text(args.out / "supervisor_sides.md", md)
+    atomic_write_text(args.out / "supervisor_sides.json", json.dumps(rows, indent=2))
     print(md)
     return 0
 

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.navigation.supervisor import (
+    ROLLOUT_ANGLES,
+    ROLLOUT_SCALES,
+    DeadlockSupervisor,
+    EscapeRule,
+    GoalSwitchingPolicy,
+    StallDetector,
+)
 from solvers import ProblemError
 
 
@@ -69,12 +78,12 @@ def test_shifted_policy_equals_goal_replacement_for_translation_invariant_law() 
 
 
 def test_escape_subgoal_is_rotated_goal_direction_at_the_set_distance() -> None:
-    veh, _, policy, sup = _supervised(side="away", angle=math.radians(135.0))
+    veh, _, policy, sup = _supervised(escape=EscapeRule(side="away", angle=math.radians(135.0)))
     p = np.array([0.4, 0.55, math.pi])  # east of the obstacle at (0.25, 0.55)
     sub = sup._escape_goal(p)
     d = -p[:2] / np.linalg.norm(p[:2])
     step = sub[:2] - p[:2]
-    assert np.isclose(np.linalg.norm(step), sup.subgoal_distance)
+    assert np.isclose(np.linalg.norm(step), sup.escape.subgoal_distance)
     cos = step @ d / np.linalg.norm(step)
     assert np.isclose(cos, math.cos(math.radians(135.0)))
 
@@ -115,8 +124,7 @@ def test_a_stall_held_by_the_lookahead_guard_alone_triggers_an_escape() -> None:
         sf.TrackingLaw(policy, veh.dynamics),
         dt=0.1,
         mode="closed_form",
-        input_set=veh.input_set,
-        lookahead_guard=True,
+        guards=[sf.InputSetGuard(veh.input_set), sf.LookaheadGuard()],
     )
     sup = DeadlockSupervisor(veh, filt, policy, dt=0.1)
     x0 = np.array([0.25, 0.85, -math.pi / 2])  # the obstacle head-on, the goal behind it
@@ -136,7 +144,7 @@ def test_supervisor_improves_success_over_plain_filter_on_seeded_starts() -> Non
     for x0 in x0s:
         ok["plain"] += sf.trajectory_metrics(veh, sf.simulate(veh, plain.step, x0)).success
     for side in ("ccw", "rollout"):
-        *_, sup = _supervised(side=side)
+        *_, sup = _supervised(escape=EscapeRule(side=side))
         for x0 in x0s:
             sup.reset()
             m = sf.trajectory_metrics(veh, sf.simulate(veh, sup, x0))
@@ -149,7 +157,7 @@ def test_rollout_escape_picks_the_best_candidate_and_leaves_the_loop_untouched()
     """The chosen (subgoal, steps) scores no worse than any candidate (each rescored from
     scratch), and choosing it restores the goal and leaves the filter's next step as
     it was: the rollouts run on copies of (x, u)."""
-    veh, filt, policy, sup = _supervised(side="rollout")
+    veh, filt, policy, sup = _supervised(escape=EscapeRule(side="rollout"))
     x = np.array([0.25, 0.72, -math.pi / 2])  # in front of the obstacle at (0.25, 0.55)
     u = np.array([0.02, 0.0])
     p = veh.position(x)
@@ -161,9 +169,9 @@ def test_rollout_escape_picks_the_best_candidate_and_leaves_the_loop_untouched()
     assert np.allclose(filt.step(x, u)[0], before)
     scores = [sup._rollout_score(x.copy(), u.copy(), g, k) for g, k in sup._rollout_candidates(p)]
     assert sup._rollout_score(x.copy(), u.copy(), chosen, steps) <= min(scores) + 1e-12
-    reach = np.linalg.norm(chosen[:2] - p[:2]) / sup.subgoal_distance
-    scales = sup.rollout_scales
-    assert any(np.isclose(reach, s) and steps == round(s * sup.duration) for s in scales)
+    reach = np.linalg.norm(chosen[:2] - p[:2]) / sup.escape.subgoal_distance
+    scales = sup.escape.rollout_scales
+    assert any(np.isclose(reach, s) and steps == round(s * sup.escape.duration) for s in scales)
 
 
 def _counting(filt):
@@ -217,16 +225,17 @@ def test_the_bounded_search_chooses_the_unbounded_argmin(x) -> None:
 def test_rollout_candidates_cover_every_angle_at_every_reach() -> None:
     """Each (reach s, angle a) gives a subgoal s·distance away along the goal direction
     rotated by a, escaping for round(s·duration) steps."""
-    _, _, _, sup = _supervised(rollout_scales=(1.0, 2.0, 0.5), duration=20)
+    _, _, _, sup = _supervised(escape=EscapeRule(rollout_scales=(1.0, 2.0, 0.5), duration=20))
     p = np.array([0.6, 0.8])
     to_goal = -p / np.linalg.norm(p)
     cands = sup._rollout_candidates(p)
-    assert len(cands) == 3 * len(sup.rollout_angles)
+    angles = sup.escape.rollout_angles
+    assert len(cands) == 3 * len(angles)
     for i, (goal, steps) in enumerate(cands):
-        s = sup.rollout_scales[i // len(sup.rollout_angles)]
-        a = sup.rollout_angles[i % len(sup.rollout_angles)]
+        s = sup.escape.rollout_scales[i // len(angles)]
+        a = angles[i % len(angles)]
         step = goal - p
-        assert np.isclose(np.linalg.norm(step), s * sup.subgoal_distance)
+        assert np.isclose(np.linalg.norm(step), s * sup.escape.subgoal_distance)
         cross = to_goal[0] * step[1] - to_goal[1] * step[0]
         assert np.isclose(step @ to_goal / np.linalg.norm(step), math.cos(a))
         assert np.isclose(cross / np.linalg.norm(step), math.sin(a), atol=1e-9)
@@ -235,13 +244,15 @@ def test_rollout_candidates_cover_every_angle_at_every_reach() -> None:
 
 def test_an_escape_lasts_the_chosen_candidates_steps() -> None:
     """A far candidate escapes for its own (longer) step count, not ``duration``."""
-    veh, _, policy, sup = _supervised(rollout_scales=(2.0,), duration=10, patience=1)
+    veh, _, policy, sup = _supervised(
+        stall=StallDetector(patience=1), escape=EscapeRule(rollout_scales=(2.0,), duration=10)
+    )
     x = np.array([0.25, 0.72, -math.pi / 2])
     sup(x, np.zeros(2))  # first call: no previous position, no stall yet
     sup(x, np.zeros(2))  # still, the filter correcting → escape
     assert sup.escapes == 1
     assert sup._escape_left == 20
-    assert np.isclose(np.linalg.norm(policy.goal - x[:2]), 2.0 * sup.subgoal_distance)
+    assert np.isclose(np.linalg.norm(policy.goal - x[:2]), 2.0 * sup.escape.subgoal_distance)
 
 
 def test_a_spread_out_search_picks_the_start_states_choice_in_bounded_calls() -> None:
@@ -249,11 +260,15 @@ def test_a_spread_out_search_picks_the_start_states_choice_in_bounded_calls() ->
     running more than 1 + 2 rollouts' filter steps, and the escape is the one chosen
     from the (x, u) at detection — though the state creeps (within the stall
     threshold) meanwhile."""
-    veh, filt, policy, sup = _supervised(rollouts_per_call=2, patience=1)
+    veh, filt, policy, sup = _supervised(
+        stall=StallDetector(patience=1), escape=EscapeRule(rollouts_per_call=2)
+    )
     x = np.array([0.25, 0.72, -math.pi / 2])  # in front of the obstacle at (0.25, 0.55)
     u = np.zeros(2)
     expected, steps = _unbounded_choice(sup, x, u)
-    longest = max(k for _, k in sup._rollout_candidates(veh.position(x))) + sup.rollout_follow
+    longest = (
+        max(k for _, k in sup._rollout_candidates(veh.position(x))) + sup.escape.rollout_follow
+    )
     calls = _counting(filt)
     sup(x, u)  # first call: no previous position yet
     searching = []
@@ -269,7 +284,9 @@ def test_a_spread_out_search_picks_the_start_states_choice_in_bounded_calls() ->
 
 
 def test_a_spread_out_search_is_dropped_when_the_state_moves_on_or_on_reset() -> None:
-    veh, _, policy, sup = _supervised(rollouts_per_call=1, patience=1)
+    veh, _, policy, sup = _supervised(
+        stall=StallDetector(patience=1), escape=EscapeRule(rollouts_per_call=1)
+    )
     x = np.array([0.25, 0.72, -math.pi / 2])
     for moved in (x + np.array([0.1, 0.0, 0.0]), None):  # 0.1 m in one step; reset()
         sup.reset()
@@ -292,31 +309,110 @@ def test_a_search_spread_over_one_call_gives_the_default_trajectory() -> None:
     x0 = np.array([0.25, 0.85, -math.pi / 2])  # the obstacle head-on: escapes happen
     states = []
     for k in (None, 14):
-        *_, sup = _supervised(rollouts_per_call=k)
+        *_, sup = _supervised(escape=EscapeRule(rollouts_per_call=k))
         states.append(sf.simulate(veh, sup, x0, horizon=6.0, dt=0.1).states)
         assert sup.escapes >= 1
     assert np.array_equal(states[0], states[1])
 
 
-def test_bad_supervisor_settings_raise() -> None:
+def test_option_defaults() -> None:
+    """The option objects' defaults, field by field."""
+    assert dataclasses.asdict(StallDetector()) == {
+        "speed": 0.05,
+        "patience": 5,
+        "v_tol": 1e-6,
+        "count_idle": True,
+        "near_goal": None,
+    }
+    assert dataclasses.asdict(EscapeRule()) == {
+        "side": "rollout",
+        "subgoal_distance": 0.4,
+        "duration": 20,
+        "subgoal_tolerance": 0.05,
+        "angle": math.radians(135.0),
+        "clearance": 0.03,
+        "rollout_angles": ROLLOUT_ANGLES,
+        "rollout_scales": ROLLOUT_SCALES,
+        "rollout_follow": 30,
+        "rollouts_per_call": None,
+    }
+    sup = _supervised()[3]
+    assert sup.stall == StallDetector() and sup.escape == EscapeRule()
+    assert sup.goal_tolerance == 0.05 and sup.dt == 0.1
+
+
+def test_options_are_frozen_normalised_and_json_able() -> None:
+    rule = EscapeRule(rollout_scales=[1, 2.5], rollout_angles=[1, -1], duration=np.int64(8))
+    assert rule.rollout_scales == (1.0, 2.5) and rule.rollout_angles == (1.0, -1.0)
+    assert type(rule.duration) is int and hash(rule) == hash(EscapeRule(**vars(rule)))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        rule.side = "ccw"  # type: ignore[misc]
+    for opts in (StallDetector(), EscapeRule(), rule, StallDetector(near_goal=0.3)):
+        text = json.dumps(dataclasses.asdict(opts), allow_nan=False)
+        back = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(text).items()}
+        assert type(opts)(**back) == opts
+
+
+def test_idle_stalls_everywhere_by_none_or_inf_alike() -> None:
+    veh = sf.Vehicle()
+    x0 = np.array([0.25, 0.85, -math.pi / 2])
+    states = []
+    for near in (None, math.inf):
+        *_, sup = _supervised(stall=StallDetector(near_goal=near))
+        states.append(sf.simulate(veh, sup, x0, horizon=4.0, dt=0.1).states)
+    assert np.array_equal(states[0], states[1])
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: StallDetector(patience=0), r"StallDetector\.patience .*integer >= 1.*got 0"),
+        (lambda: StallDetector(patience=2.0), r"StallDetector\.patience .*got 2\.0"),
+        (lambda: StallDetector(speed=0.0), r"StallDetector\.speed .*m/s.*got 0\.0"),
+        (lambda: StallDetector(v_tol=math.nan), r"StallDetector\.v_tol .*got nan"),
+        (lambda: StallDetector(count_idle=1), r"StallDetector\.count_idle .*got 1"),
+        (lambda: StallDetector(near_goal=-0.3), r"StallDetector\.near_goal .*got -0\.3"),
+        (lambda: EscapeRule(side="left"), r"EscapeRule\.side must be one of .*got 'left'"),
+        (lambda: EscapeRule(angle=4.0), r"EscapeRule\.angle .*rad.*got 4\.0"),
+        (lambda: EscapeRule(duration=0), r"EscapeRule\.duration .*steps.*got 0"),
+        (lambda: EscapeRule(subgoal_distance=-1.0), r"EscapeRule\.subgoal_distance .*m"),
+        (lambda: EscapeRule(subgoal_tolerance=math.inf), r"EscapeRule\.subgoal_tolerance"),
+        (lambda: EscapeRule(clearance="0.03"), r"EscapeRule\.clearance .*got '0\.03'"),
+        (lambda: EscapeRule(rollout_angles=()), r"EscapeRule\.rollout_angles .*at least one"),
+        (lambda: EscapeRule(rollout_angles=(math.inf,)), r"EscapeRule\.rollout_angles"),
+        (lambda: EscapeRule(rollout_follow=-1), r"EscapeRule\.rollout_follow .*>= 0.*got -1"),
+        (lambda: EscapeRule(rollout_follow=980), r"1000 steps.*= 1020"),
+        (lambda: EscapeRule(rollout_scales=("far",)), r"EscapeRule\.rollout_scales .*'far'"),
+        (lambda: EscapeRule(rollout_scales="12"), r"EscapeRule\.rollout_scales"),
+        (lambda: EscapeRule(rollout_scales=()), r"EscapeRule\.rollout_scales .*at least one"),
+        (lambda: EscapeRule(rollout_scales=(1.0, 0.0)), r"EscapeRule\.rollout_scales"),
+        (lambda: EscapeRule(rollout_scales=(math.nan,)), r"EscapeRule\.rollout_scales"),
+    ]
+    + [
+        (lambda bad=bad: EscapeRule(rollouts_per_call=bad), r"EscapeRule\.rollouts_per_call")
+        for bad in (0, True, 1.5, "2")
+    ],
+)
+def test_bad_options_raise_naming_field_value_and_expectation(make, message) -> None:
+    with pytest.raises(ProblemError, match=message):
+        make()
+
+
+def test_rollout_only_fields_are_free_for_fixed_rules() -> None:
+    """Empty candidate lists and long rollouts are refused only for ``side="rollout"``."""
+    rule = EscapeRule(side="ccw", rollout_angles=(), rollout_scales=(), rollout_follow=2000)
+    assert rule.longest_rollout == 2000
+
+
+def test_bad_supervisor_arguments_raise() -> None:
     veh, filt, policy, _ = _supervised()
-    with pytest.raises(ProblemError, match="patience"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, patience=0)
-    with pytest.raises(ProblemError, match="angle"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, angle=4.0)
-    with pytest.raises(ProblemError, match="side"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, side="left")
-    with pytest.raises(ProblemError, match="rollout_angles"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_angles=())
-    for bad in (0, True, 1.5, "2"):
-        with pytest.raises(ProblemError, match="rollouts_per_call"):
-            DeadlockSupervisor(veh, filt, policy, dt=0.1, rollouts_per_call=bad)
-    with pytest.raises(ProblemError, match="1000 steps"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_follow=980)
-    with pytest.raises(ProblemError, match="rollout_scales"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_scales=("far",))
-    for scales in ((), (1.0, 0.0), (math.nan,)):
-        with pytest.raises(ProblemError, match="rollout_scales"):
-            DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_scales=scales)
-    with pytest.raises(ProblemError, match="rollout_follow"):
-        DeadlockSupervisor(veh, filt, policy, dt=0.1, rollout_follow=-1)
+    with pytest.raises(ProblemError, match=r"DeadlockSupervisor\.stall must be a StallDetector"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, stall={"patience": 3})
+    with pytest.raises(ProblemError, match=r"DeadlockSupervisor\.escape must be an EscapeRule"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, escape=StallDetector())
+    with pytest.raises(ProblemError, match=r"DeadlockSupervisor\.dt .*\(s\), got 0"):
+        DeadlockSupervisor(veh, filt, policy, dt=0)
+    with pytest.raises(ProblemError, match=r"DeadlockSupervisor\.goal_tolerance"):
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, goal_tolerance=-0.05)
+    with pytest.raises(TypeError, match="side"):  # the old keyword list is gone
+        DeadlockSupervisor(veh, filt, policy, dt=0.1, side="rollout")  # type: ignore[call-arg]

@@ -13,9 +13,10 @@ method. Both are controllers ``(x, u_prev) -> (u_next, info)`` for
 :func:`safefilter.simulate`.
 
 The packages are an optional extra, ``pip install 'safefilter[baselines]'``; importing
-this package does not import them. Constructing a baseline whose package is missing
-raises :class:`~solvers.exceptions.SolverNotFoundError` naming that command, and
-:func:`available_baselines` lists the baselines that can be built here.
+this package does not import them. :func:`make_baseline` for a baseline whose package
+is missing raises ``solvers.exceptions.MissingDependencyError`` (an ``ImportError``)
+naming that command,
+and :func:`available_baselines` lists the baselines that can be built here.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from __future__ import annotations
 import importlib.util
 from typing import Any
 
-from solvers.exceptions import SolverNotFoundError
+from solvers.exceptions import ProblemError
 
 from .cadrl import CADRL, CADRLSettings
 from .orca_mapf import ORCAMAPF, ORCAMAPFSettings, circle_polygon, signed_area
@@ -80,11 +81,12 @@ def make_baseline(name: str, system: Any, **settings: Any) -> Any:
 
     Raises
     ------
-    SolverNotFoundError
-        On an unknown name, or when the baseline's package is not installed.
+    ProblemError
+        On an unknown name.
+    solvers.exceptions.MissingDependencyError
+        When a package the baseline needs for ``system`` is not installed.
     """
     if name not in _CLASSES:
-        raise SolverNotFoundError(f"unknown baseline {name!r}; expected one of {sorted(_CLASSES)}")
-    cls = _CLASSES[name]
+        raise ProblemError(f"unknown baseline {name!r}; expected one of {sorted(_CLASSES)}")
     config = (ORCAMAPFSettings if name == "orca_mapf" else CADRLSettings)(**settings)
-    return cls(system, config)
+    return _CLASSES[name](system, config)

@@ -68,7 +68,7 @@ def load_sa_cadrl() -> Any:
 
     Raises
     ------
-    SolverNotFoundError
+    MissingDependencyError
         When ``gym-collision-avoidance`` (or ``gym``) is not installed.
     SolverError
         When the shipped network file is missing or cannot be read.
@@ -174,7 +174,7 @@ class CADRL:
 
     Raises
     ------
-    SolverNotFoundError
+    MissingDependencyError
         When ``gym-collision-avoidance`` or ``gym`` is not installed.
     """
 

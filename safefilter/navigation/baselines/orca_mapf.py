@@ -182,7 +182,7 @@ class ORCAMAPF:
 
     Raises
     ------
-    SolverNotFoundError
+    MissingDependencyError
         When ``pyrvo``/``extremitypathfinder`` (2-D) or ``rvo23d``/``pathfinding3d``
         (3-D) is not installed.
     ProblemError

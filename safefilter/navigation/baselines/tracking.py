@@ -47,8 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from safefilter.systems.quadrotor import INNER_LOOP_GAINS, attitude_inputs
-from solvers.exceptions import ProblemError, SolverNotFoundError
+from safefilter.systems.quadrotor_control import INNER_LOOP_GAINS, attitude_inputs
+from solvers.exceptions import MissingDependencyError, ProblemError
 
 __all__ = [
     "BaselineInfo",
@@ -92,7 +92,7 @@ class BaselineInfo:
 
 
 def import_optional(module: str, baseline: str) -> ModuleType:
-    """Import ``module`` or raise a ``SolverNotFoundError`` naming the pip extra.
+    """Import ``module`` or raise a ``MissingDependencyError`` naming the pip extra.
 
     Parameters
     ----------
@@ -102,7 +102,7 @@ def import_optional(module: str, baseline: str) -> ModuleType:
     try:
         return importlib.import_module(module)
     except ImportError as exc:
-        raise SolverNotFoundError(
+        raise MissingDependencyError(
             f"the {baseline} baseline needs the package providing {module!r}, which is not "
             f"installed; install the baselines extra with: {INSTALL_HINT}"
         ) from exc
