@@ -1,14 +1,15 @@
-"""Counterexample-guided refinement of a learned barrier h_θ (docs/design.md §7, issue 3).
+"""Counterexample-guided refinement of a learned barrier h_θ (docs/design.md §7).
 
-The loop::
+The loop, with ``verify`` a verifier of a barrier (e.g. ``verification.verify_icbf``
+with fixed F, φ, box, settings and labels)::
 
-    report = verify_icbf(h_θ, …)                     # grid or Sobol sample of X × U
+    report = verify(h_θ)                              # grid or Sobol sample of X × U
     while report.violations[target] > 0 for some target and round < rounds:
         pool += worst violating points (+ jittered copies within a cell), labelled
                 by the ground-truth labels (safe iff x ∈ S_x and u ∈ U)
         fine-tune h_θ with learning.losses.barrier_loss on batches mixing the pool
                 with the original labelled data D_h
-        report = verify_icbf(h_θ, …)
+        report = verify(h_θ)
 
 F_θ and φ stay fixed (they are evaluated once per round on the training points).
 The barrier passed in is never modified: a deep copy is refined and returned.
@@ -237,8 +238,10 @@ def counterexample_loop(
         loop never hands back a barrier worse than it was given.
     verifier : callable h -> report
         Verifies a barrier, e.g. ``lambda h: verification.verify_icbf(h, F, phi, x_box,
-        u_box, gamma=..., v_max=..., safe=labels, resolution=...)``. Injected, because
-        ``learning`` does not import ``verification`` (imports flow one way; the
+        u_box, settings=settings, safe=labels)`` with ``settings`` a
+        ``verification.VerifySettings`` holding the same γ and v_max (and a grid
+        resolution, so that counterexamples are jittered within a cell). Injected,
+        because ``learning`` does not import ``verification`` (imports flow one way; the
         composition root, ``safefilter verify``, wires the two).
     """
     if rounds < 0:

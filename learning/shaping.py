@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from safefilter.systems.base import position_index
+from safefilter.torch_models import soft_min_torch
 from solvers.exceptions import ProblemError
 
 __all__ = ["structured_target", "StructuredBarrier"]
@@ -100,4 +101,4 @@ class StructuredBarrier(torch.nn.Module):
         )
         h_u = self.r_u**2 - ((u - self.u_center.to(u)) ** 2).sum(-1)
         rows = torch.cat([h_obs, h_u[:, None]], dim=1)
-        return -torch.logsumexp(-self.beta * rows, dim=1) / self.beta
+        return soft_min_torch(rows, self.beta, dim=1)

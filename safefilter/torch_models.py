@@ -1,9 +1,12 @@
 """The torch autograd path: any torch module ``h(x, u)`` gives p and q.
 
-Two layers:
+Three layers:
 
 - ``icbf_pq_torch``: batched torch tensors in, ``(h, p, q)`` out, differentiable
   (``create_graph=True``) so training and verification share one formula;
+- torch building blocks: ``soft_min_torch`` (the soft-min of barrier rows) and
+  ``TorchTrackingLaw`` (the tracking integral law ``φ = (∂π/∂x)·F − K(u − π(x))``
+  of docs/design.md §1 for torch π and F);
 - ``TorchBarrier`` / ``TorchDynamics`` / ``TorchPolicy``: numpy adapters that make
   torch modules fit the filter's protocols (``Barrier.rows``, ``Dynamics``,
   ``Policy`` with ``jacobian``), so a user's own trained networks plug into
@@ -24,7 +27,15 @@ from solvers.exceptions import ProblemError
 
 from .protocols import BarrierRows
 
-__all__ = ["icbf_pq_torch", "TorchBarrier", "TorchDynamics", "TorchPolicy", "apply_gamma"]
+__all__ = [
+    "icbf_pq_torch",
+    "soft_min_torch",
+    "TorchTrackingLaw",
+    "TorchBarrier",
+    "TorchDynamics",
+    "TorchPolicy",
+    "apply_gamma",
+]
 
 
 def apply_gamma(gamma: Any, h: torch.Tensor) -> torch.Tensor:
@@ -75,6 +86,61 @@ def icbf_pq_torch(
     return h, dh_du, q
 
 
+def soft_min_torch(rows: torch.Tensor, beta: float, dim: int = -1) -> torch.Tensor:
+    """Soft-min ``−(1/β) log Σ_i exp(−β rows_i)`` over ``dim`` (differentiable).
+
+    Parameters
+    ----------
+    rows : tensor (..., M, ...)
+        Barrier rows h_i (units of h), reduced over ``dim``.
+    beta : float
+        Sharpness β > 0 (1/units of h): the value lies below ``min_i rows_i`` by at
+        most ``log(M)/β`` and tends to it as β → ∞.
+    dim : int
+        The axis of the M rows.
+
+    Returns
+    -------
+    tensor
+        ``rows`` with ``dim`` removed; computed with ``torch.logsumexp`` (no overflow).
+    """
+    return -torch.logsumexp(-beta * rows, dim=dim) / beta
+
+
+class TorchTrackingLaw(torch.nn.Module):
+    """The tracking integral law ``φ(x, u) = (∂π/∂x)(x) F(x, u) − K (u − π(x))`` (N, m).
+
+    u̇ = φ makes the input follow the policy: ``d/dt (u − π(x)) = −K (u − π(x))``
+    along ẋ = F(x, u) (docs/design.md §1). Units of u per second.
+
+    Parameters
+    ----------
+    policy : callable x (N, n) -> (N, m)
+        The policy π, a torch module or function of tensors, differentiable in x.
+    dynamics : callable x (N, n), u (N, m) -> (N, n)
+        ẋ = F(x, u), units of x per second.
+    gain : float
+        K (1/s).
+
+    Notes
+    -----
+    ``(∂π/∂x) F`` is a forward-mode directional derivative (``torch.func.jvp``), one
+    per row, so no Jacobian is formed. ``torch.func.jvp`` keeps global forward-AD
+    state: do not call one law from several threads at once.
+    """
+
+    def __init__(self, policy: Any, dynamics: Any, gain: float = 10.0) -> None:
+        super().__init__()
+        self.policy = policy
+        self.dynamics = dynamics
+        self.gain = float(gain)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        f = self.dynamics(x, u)
+        pi, dpi = torch.func.jvp(self.policy, (x,), (f,))  # type: ignore[misc]
+        return dpi - self.gain * (u - pi)
+
+
 class TorchBarrier:
     """A torch module ``h(x (N,n), u (N,m)) -> (N,)`` as a one-row ``Barrier``."""
 
@@ -91,12 +157,16 @@ class TorchBarrier:
         return BarrierRows(h.detach().double().numpy(), gx.double().numpy(), gu.double().numpy())
 
     def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Batched h (N,) for x (N, n), u (N, m), no gradients."""
+        """h (N,) for x (N, n), u (N, m), or h (1,) for one point x (n,), u (m,); no
+        gradients."""
+        x, u = np.asarray(x), np.asarray(u)
+        single = x.ndim == 1
+        xb, ub = (x[None, :], u[None, :]) if single else (x, u)
         with torch.no_grad():
             h = self.module(
-                torch.as_tensor(x, dtype=self.dtype), torch.as_tensor(u, dtype=self.dtype)
+                torch.as_tensor(xb, dtype=self.dtype), torch.as_tensor(ub, dtype=self.dtype)
             )
-        return _scalar_output(h, len(x)).double().numpy()
+        return _scalar_output(h, len(xb)).double().numpy()
 
 
 class TorchDynamics:

@@ -1,10 +1,12 @@
-"""Tests of the sampling-based ICBF verifier (issue 3), with planted failures."""
+"""Tests of the sampling-based ICBF verifier, with planted failures."""
 
 from __future__ import annotations
 
 import itertools
 import json
 import math
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,10 +15,16 @@ import torch
 from solvers.exceptions import ProblemError
 from verification import (
     CHECK_NAMES,
+    CheckSettings,
     GridSampler,
+    LipschitzSettings,
     ProductBox,
+    ReportSettings,
+    SamplingSettings,
     SobolSampler,
     UniformSampler,
+    VerificationWarning,
+    VerifySettings,
     certify_cells,
     empirical_lipschitz,
     margin_lipschitz_bound,
@@ -25,11 +33,23 @@ from verification import (
     read_report,
     verify_icbf,
 )
-from verification.checks import CheckSettings, evaluate_points, run_checks
+from verification.checks import evaluate_points, run_checks
 from verification.examples import VehicleSoftMinBarrier, vehicle_example
 from verification.lipschitz import LipschitzBound, bounded_margin
 
-QUIET = dict(progress=False, lipschitz_pairs=2000, qp_crosscheck=8, figures=False)
+QUIET: dict[str, Any] = dict(
+    progress=False,
+    lipschitz=LipschitzSettings(pairs=2000),
+    report=ReportSettings(qp_crosscheck=8, figures=False),
+)
+"""VerifySettings fields of a fast run without progress bar or figure planes."""
+
+
+def grid(resolution, **checks) -> VerifySettings:
+    """Quiet settings on a grid of ``resolution`` cells with ``CheckSettings(**checks)``."""
+    return VerifySettings(
+        checks=CheckSettings(**checks), sampling=SamplingSettings(resolution=resolution), **QUIET
+    )
 
 
 @pytest.fixture(autouse=True)
@@ -93,7 +113,7 @@ class XUNet(torch.nn.Module):
         self.register_buffer("scale", torch.linspace(0.5, 2.0, n + m, dtype=torch.float64))
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        y = self.net(torch.cat([x, u], -1) * self.scale)
+        y = self.net(torch.cat([x, u], -1) * self.get_buffer("scale"))
         return y[:, 0] if self.scalar else y
 
 
@@ -137,9 +157,7 @@ def test_bad_input_raises_problem_error():
             zero_phi,
             ([0, 0], [1, 1]),
             ([0], [1]),
-            resolution=3,
-            samples=8,
-            **QUIET,
+            settings=VerifySettings(sampling=SamplingSettings(resolution=3, samples=8), **QUIET),
         )
     with pytest.raises(ProblemError, match="v_max"):
         CheckSettings(v_max=-1.0)
@@ -148,9 +166,7 @@ def test_bad_input_raises_problem_error():
         return torch.zeros(x.shape[0], 2, dtype=x.dtype)
 
     with pytest.raises(ProblemError, match="shape"):
-        verify_icbf(
-            wrong_shape, drift, zero_phi, ([0, 0], [1, 1]), ([0], [1]), resolution=3, **QUIET
-        )
+        verify_icbf(wrong_shape, drift, zero_phi, ([0, 0], [1, 1]), ([0], [1]), settings=grid(3))
 
 
 # ----------------------------------------------------------------------- planted failures
@@ -161,9 +177,7 @@ def test_barrier_without_u_dependence_is_reported_where_q_is_positive():
     res = (9, 3, 4)
     box_x = ([-1.5, -1.0], [1.5, 1.0])
     box_u = ([-1.0], [1.0])
-    report = verify_icbf(
-        no_u_barrier, drift, zero_phi, box_x, box_u, gamma=1.0, resolution=res, **QUIET
-    )
+    report = verify_icbf(no_u_barrier, drift, zero_phi, box_x, box_u, settings=grid(res, gamma=1.0))
     # Independent count on the same cell-centre grid.
     x0 = -1.5 + (np.arange(9) + 0.5) * 3.0 / 9
     h = 1 - x0**2
@@ -200,12 +214,11 @@ def test_sign_error_on_a_known_region_is_caught_with_the_right_count():
         damping_phi,
         box_x,
         box_u,
-        resolution=res,
+        settings=grid(res),
         safe=safe,
-        **QUIET,
     )
     bad = verify_icbf(
-        flipped, single_integrator, damping_phi, box_x, box_u, resolution=res, safe=safe, **QUIET
+        flipped, single_integrator, damping_phi, box_x, box_u, settings=grid(res), safe=safe
     )
     c = -1.2 + (np.arange(res) + 0.5) * 2.4 / res
     Z = np.array(list(itertools.product(c, c, c)))
@@ -229,11 +242,8 @@ def test_valid_ball_icbf_passes_every_check():
         damping_phi,
         ([-1.1, -1.1], [1.1, 1.1]),
         ([-1.1], [1.1]),
-        gamma=1.0,
-        v_max=10.0,
-        resolution=10,
+        settings=grid(10, gamma=1.0, v_max=10.0),
         safe=safe,
-        **QUIET,
     )
     assert report.points_in_S > 0
     for name in CHECK_NAMES:
@@ -242,8 +252,11 @@ def test_valid_ball_icbf_passes_every_check():
 
 def test_analytic_vehicle_icbf_satisfies_the_definition_and_states_the_bounded_gap():
     ex = vehicle_example()
-    kw = dict(gamma=5.0, resolution=(7, 7, 8, 6, 6), condition_set="h", **QUIET)
-    report = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, v_max=1.0, **kw)
+    kw = dict(gamma=5.0, condition_set="h")
+    res = (7, 7, 8, 6, 6)
+    report = verify_icbf(
+        ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, settings=grid(res, v_max=1.0, **kw)
+    )
     # The definition (p = 0 ⇒ q ≤ 0) and the paper's admissible-input statement hold.
     assert report.violations["icbf_condition"] == 0
     assert report.violations["admissible_input"] == 0
@@ -254,7 +267,12 @@ def test_analytic_vehicle_icbf_satisfies_the_definition_and_states_the_bounded_g
     assert report.violations["bounded_icbf_condition"] > 0
     assert report.max_correction > 1.0
     big = verify_icbf(
-        ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, v_max=1.001 * report.max_correction, **kw
+        ex.h,
+        ex.F,
+        ex.phi,
+        ex.x_box,
+        ex.u_box,
+        settings=grid(res, v_max=1.001 * report.max_correction, **kw),
     )
     assert big.violations["bounded_icbf_condition"] == 0
     assert big.violations["qp_feasibility"] == 0
@@ -331,16 +349,13 @@ def test_qp_feasibility_agrees_with_the_solvers_package():
         ex.phi,
         ex.x_box,
         ex.u_box,
-        gamma=5.0,
-        v_max=1.0,
-        resolution=5,
-        u_lb=[-0.5, -0.5],
-        u_ub=[0.5, 0.5],
-        dt=0.1,
-        progress=False,
-        lipschitz_pairs=500,
-        qp_crosscheck=40,
-        figures=False,
+        settings=VerifySettings(
+            checks=CheckSettings(gamma=5.0, v_max=1.0, u_lb=[-0.5, -0.5], u_ub=[0.5, 0.5], dt=0.1),
+            sampling=SamplingSettings(resolution=5),
+            lipschitz=LipschitzSettings(pairs=500),
+            report=ReportSettings(qp_crosscheck=40, figures=False),
+            progress=False,
+        ),
     )
     qp = report.qp_crosscheck
     assert qp["checked"] >= 30
@@ -425,12 +440,13 @@ def test_grid_certificate_is_sound_on_a_smooth_network():
         damping_phi,
         ([-1.0], [1.0]),
         ([-1.0], [1.0]),
-        gamma=1.0,
-        v_max=1.0,
-        resolution=60,
-        F_lipschitz=1.0,
-        phi_lipschitz=1.0,
-        **QUIET,
+        settings=VerifySettings(
+            checks=CheckSettings(gamma=1.0, v_max=1.0),
+            sampling=SamplingSettings(resolution=60),
+            lipschitz=LipschitzSettings(pairs=2000, F_lipschitz=1.0, phi_lipschitz=1.0),
+            report=ReportSettings(qp_crosscheck=8, figures=False),
+            progress=False,
+        ),
     )
     cert = report.certificates["bounded_icbf_margin"]
     assert cert.lipschitz.finite and cert.certified > 0
@@ -455,13 +471,14 @@ def test_report_json_round_trips_and_html_has_the_figures(tmp_path):
         ex.phi,
         ex.x_box,
         ex.u_box,
-        gamma=5.0,
-        v_max=1.0,
-        resolution=6,
+        settings=VerifySettings(
+            checks=CheckSettings(gamma=5.0, v_max=1.0),
+            sampling=SamplingSettings(resolution=6),
+            lipschitz=LipschitzSettings(pairs=1000),
+            report=ReportSettings(qp_crosscheck=4),
+            progress=False,
+        ),
         safe=ex.safe,
-        progress=False,
-        lipschitz_pairs=1000,
-        qp_crosscheck=4,
         command=["safefilter", "verify", "test"],
     )
     paths = report.write(tmp_path / "out")
@@ -537,14 +554,14 @@ def test_counterexample_loop_reduces_grid_violations_and_keeps_the_original():
             phi,
             ([-1.5], [1.5]),
             ([-0.8], [0.8]),
-            gamma=1.0,
-            v_max=1.0,
+            settings=VerifySettings(
+                checks=CheckSettings(gamma=1.0, v_max=1.0),
+                sampling=SamplingSettings(resolution=60),
+                lipschitz=LipschitzSettings(pairs=200),
+                report=ReportSettings(qp_crosscheck=0, figures=False),
+                progress=False,
+            ),
             safe=labels,
-            resolution=60,
-            lipschitz_pairs=200,
-            progress=False,
-            figures=False,
-            qp_crosscheck=0,
         ),
     )
     first, best = res.history[0]["violations"], res.final.violations
@@ -562,11 +579,8 @@ def test_counterexample_loop_reduces_grid_violations_and_keeps_the_original():
         phi,
         ([-1.5], [1.5]),
         ([-0.8], [0.8]),
-        gamma=1.0,
-        v_max=1.0,
-        resolution=60,
+        settings=grid(60, gamma=1.0, v_max=1.0),
         safe=labels,
-        **QUIET,
     )
     assert again.violations == best
     assert (
@@ -580,8 +594,10 @@ def test_counterexample_loop_reduces_grid_violations_and_keeps_the_original():
 def _fake_run(tmp_path, name="vehicle"):
     """A run folder with random networks (plumbing only) and a small D_h."""
     from learning.checkpoints import save_network, write_run_config
-    from learning.data import angle_indices, atomic_savez, make_system, system_spec
+    from learning.data import angle_indices, system_spec
     from learning.networks import BarrierNet, DynamicsNet, PolicyNet
+    from safefilter.systems.registry import make_system
+    from solvers.atomic_io import atomic_savez
 
     torch.manual_seed(0)
     system = make_system(name, seed=0)
@@ -636,12 +652,34 @@ def test_verify_command_writes_reports_and_refines(tmp_path, capsys):
     assert main([str(tmp_path / "missing")]) == 2
 
 
+def test_verify_command_maps_its_flags_to_the_settings(tmp_path, capsys):
+    from safefilter.commands.verify import main
+
+    run = _fake_run(tmp_path)
+    out = tmp_path / "out"
+    flags = ["--no-progress", "--lipschitz-pairs", "300", "--seed", "4", "--chunk-size", "50"]
+    flags += ["--v-max", "2.5", "--p-tol", "1e-5", "--threads", "1"]
+    with pytest.warns(VerificationWarning, match="not a grid"):
+        assert main([str(run), "--samples", "64", "--out", str(out), *flags]) == 0
+    rep = read_report(out)
+    assert rep["points_checked"] == 64 and rep["settings"]["sampler"]["kind"] == "sobol"
+    assert rep["settings"]["sampler"]["seed"] == 4 and rep["settings"]["seed"] == 4
+    assert rep["settings"]["lipschitz_pairs"] == 300 and rep["settings"]["chunk_size"] == 50
+    assert rep["settings"]["v_max"] == 2.5 and rep["settings"]["p_tol"] == 1e-5
+    assert rep["certificates"] == {}  # samples, not a grid
+    capsys.readouterr()
+    assert main([str(run), "--samples", "0", "--out", str(out), "--no-progress"]) == 2
+    assert "SamplingSettings.samples" in capsys.readouterr().err
+
+
 def test_threads_setting_is_restored_and_chunking_does_not_change_the_report():
     ex = vehicle_example()
-    kw = dict(gamma=5.0, v_max=1.0, resolution=(7, 7, 8, 6, 6), safe=ex.safe, **QUIET)
-    one = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, chunk_size=65536, **kw)
+    base = grid((7, 7, 8, 6, 6), gamma=5.0, v_max=1.0)
+    one_settings = replace(base, sampling=replace(base.sampling, chunk_size=65536))
+    many_settings = replace(base, sampling=replace(base.sampling, chunk_size=301), threads=2)
+    one = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, settings=one_settings, safe=ex.safe)
     before = torch.get_num_threads()
-    many = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, chunk_size=301, threads=2, **kw)
+    many = verify_icbf(ex.h, ex.F, ex.phi, ex.x_box, ex.u_box, settings=many_settings, safe=ex.safe)
     assert torch.get_num_threads() == before
     assert one.violations == many.violations and one.worst == many.worst
     assert one.violations["bounded_icbf_condition"] > 0

@@ -1,7 +1,8 @@
 """Sampling-based verification of ICBFs with Lipschitz-certified coverage and reports.
 
-``verify_icbf(h, F, phi, x_box, u_box, ...)`` checks, at every point of a grid or a
-Sobol' sample of a box of X × U (batched in torch, chunked so memory stays bounded):
+``verify_icbf(h, F, phi, x_box, u_box, settings=VerifySettings(...), safe=labels)``
+checks, at every point of a grid or a Sobol' sample of a box of X × U (batched in
+torch, chunked so memory stays bounded):
 label agreement, the ICBF condition ``p = 0 ⇒ q ≤ 0`` on S, its bounded form
 ``q ≤ v_max‖p‖``, QP feasibility under rate and input bounds, and the paper's
 admissible-input statement; it bounds the margin's Lipschitz constant (weight
@@ -12,9 +13,9 @@ torch (it is the verifier's array library); ``import safefilter`` does not.
 
 from __future__ import annotations
 
-from .api import DEFAULT_GRID_POINTS, system_labels, verify_icbf
+from .api import system_labels, verify_icbf
 from .certify import CellCertificate, certify_cells
-from .checks import CHECK_DESCRIPTIONS, CHECK_NAMES, CheckSettings, run_checks
+from .checks import CHECK_DESCRIPTIONS, CHECK_NAMES, run_checks
 from .lipschitz import (
     LipschitzBound,
     empirical_lipschitz,
@@ -24,11 +25,19 @@ from .lipschitz import (
 )
 from .report import VerificationReport, read_report
 from .samplers import (
+    DEFAULT_GRID_POINTS,
     GridSampler,
     ProductBox,
     SobolSampler,
     UniformSampler,
     VerificationWarning,
+)
+from .settings import (
+    CheckSettings,
+    LipschitzSettings,
+    ReportSettings,
+    SamplingSettings,
+    VerifySettings,
 )
 
 __all__ = [
@@ -39,11 +48,15 @@ __all__ = [
     "DEFAULT_GRID_POINTS",
     "GridSampler",
     "LipschitzBound",
+    "LipschitzSettings",
     "ProductBox",
+    "ReportSettings",
+    "SamplingSettings",
     "SobolSampler",
     "UniformSampler",
     "VerificationReport",
     "VerificationWarning",
+    "VerifySettings",
     "certify_cells",
     "empirical_lipschitz",
     "margin_lipschitz_bound",

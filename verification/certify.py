@@ -23,6 +23,9 @@ apart and never called certified without that qualifier.
 
 "Certified fraction of S" counts cells whose centre lies in S (the set the
 checks apply to): the certified ones among them, divided by their number.
+
+``certify_grid`` is the verifier's certification step: the bounded-ICBF margin
+with the weight-norm and with the (scaled) empirical constant, and the sign of h.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from solvers.exceptions import ProblemError
 
 from .lipschitz import LipschitzBound
 
-__all__ = ["CellCertificate", "certify_cells"]
+__all__ = ["CellCertificate", "certify_cells", "certify_grid"]
 
 
 @dataclass(frozen=True)
@@ -157,3 +160,70 @@ def certify_cells(
         uncertified_count=int(bad.size),
         certified_mask=ok,
     )
+
+
+def certify_grid(
+    margin: np.ndarray,
+    h: np.ndarray,
+    in_S: np.ndarray,
+    safe: np.ndarray | None,
+    lipschitz: dict[str, LipschitzBound],
+    cell_radius: float,
+    safety: float,
+) -> dict[str, CellCertificate]:
+    """Every certificate of a grid pass.
+
+    Parameters
+    ----------
+    margin : float array (N,)
+        Bounded-ICBF margin ``g = v_max‖p‖ − q`` (units of h/s) at the N cell centres.
+    h : float array (N,)
+        h at the cell centres (units of h).
+    in_S : bool array (N,)
+        Centres in S.
+    safe : bool array (N,) or None
+        Centre labels (None without labels).
+    lipschitz : dict[str, LipschitzBound]
+        ``margin_constants``' result (keys ``"bounded_icbf_margin/weight-norm"``,
+        ``"bounded_icbf_margin/empirical"``, ``"h/weight-norm"``).
+    cell_radius : float
+        r = ½‖δ‖₂ of the grid (units of z).
+    safety : float
+        Factor applied to the empirical constant.
+
+    Returns
+    -------
+    dict[str, CellCertificate]
+        ``"bounded_icbf_margin"``: g > L r with the weight-norm L (a proof);
+        ``"bounded_icbf_margin/empirical"``: g > (safety · L_emp) r (no proof);
+        ``"h_sign"`` (with labels): h > L_h r on safe centres and −h > L_h r on unsafe
+        ones, over all N cells; ``"h_sign_S"``: h > L_h r on the centres of S ∩ {h ≥ 0}.
+    """
+    emp = lipschitz["bounded_icbf_margin/empirical"]
+    emp_scaled = LipschitzBound(
+        emp.value * safety,
+        emp.quantity,
+        "empirical",
+        f"{safety} x the empirical estimate ({emp.assumptions})",
+    )
+    wn_h = lipschitz["h/weight-norm"]
+    out = {
+        "bounded_icbf_margin": certify_cells(
+            margin,
+            in_S,
+            lipschitz["bounded_icbf_margin/weight-norm"],
+            cell_radius,
+            "bounded_icbf_margin",
+        ),
+        "bounded_icbf_margin/empirical": certify_cells(
+            margin, in_S, emp_scaled, cell_radius, "bounded_icbf_margin"
+        ),
+    }
+    if safe is not None:
+        # h's sign on labelled cells: margin h where the centre is safe, −h where unsafe.
+        sign_margin = np.where(safe, h, -h).astype(np.float32)
+        out["h_sign"] = certify_cells(
+            sign_margin, np.ones(len(h), dtype=bool), wn_h, cell_radius, "h_sign_margin"
+        )
+    out["h_sign_S"] = certify_cells(h, in_S & (h >= 0), wn_h, cell_radius, "h")
+    return out

@@ -63,10 +63,11 @@ from safefilter.torch_models import icbf_pq_torch
 from solvers.closed_form import closed_form
 from solvers.exceptions import ProblemError
 
+from .settings import CheckSettings
+
 __all__ = [
     "CHECK_NAMES",
     "CHECK_DESCRIPTIONS",
-    "CheckSettings",
     "CheckOutcome",
     "CheckAccumulator",
     "PointBatch",
@@ -103,116 +104,6 @@ CHECK_DESCRIPTIONS = {
     ),
 }
 """One line per check: what a violation means."""
-
-
-@dataclass(frozen=True)
-class CheckSettings:
-    """Tolerances and bounds of the checks.
-
-    Parameters
-    ----------
-    gamma : float or callable
-        Extended class-K∞ γ: a float γ₀ means ``γ(h) = γ₀ h`` (1/s).
-    v_max : float
-        Bound on ‖v‖₂ of the bounded ICBF condition (units of u per second), > 0.
-    p_tol : float
-        ‖p‖₂ at or below which p counts as zero, ≥ 0.
-    v_lb, v_ub : array (m,) or None
-        Rate bounds on v for ``qp_feasibility``; None means ``±v_max`` per component.
-    u_lb, u_ub : array (m,) or None
-        Bounds on the next input ``u + Δt(φ + v)``; need ``dt``.
-    dt : float or None
-        Step Δt (s) of the input bounds.
-    condition_set : {"h", "union", "labels"}
-        Where the ICBF checks apply when labels are given: ``"h"`` is ``S = {h ≥ 0}``,
-        ``"union"`` is ``{h ≥ 0} ∪ {labelled safe}`` (default; the set where
-        training also enforced the condition), ``"labels"`` is the labelled-safe set.
-        Without labels it is always ``{h ≥ 0}``.
-    """
-
-    gamma: Any = 1.0
-    v_max: float = 1.0
-    p_tol: float = 1e-6
-    v_lb: Any = None
-    v_ub: Any = None
-    u_lb: Any = None
-    u_ub: Any = None
-    dt: float | None = None
-    condition_set: str = "union"
-
-    def __post_init__(self) -> None:
-        if not callable(self.gamma):
-            g = float(self.gamma)
-            if not np.isfinite(g) or g <= 0:
-                raise ProblemError(
-                    f"gamma must be a positive float or a callable, got {self.gamma!r}"
-                )
-        if not np.isfinite(self.v_max) or self.v_max <= 0:
-            raise ProblemError(
-                f"v_max must be a finite positive float (units of u/s), got {self.v_max}"
-            )
-        if not np.isfinite(self.p_tol) or self.p_tol < 0:
-            raise ProblemError(f"p_tol must be a finite float >= 0, got {self.p_tol}")
-        if self.condition_set not in ("h", "union", "labels"):
-            raise ProblemError(
-                f"condition_set must be 'h', 'union' or 'labels', got {self.condition_set!r}"
-            )
-        if (self.u_lb is not None or self.u_ub is not None) and (
-            self.dt is None or not np.isfinite(self.dt) or self.dt <= 0
-        ):
-            raise ProblemError(
-                "u_lb / u_ub (next-input bounds) need a positive step dt in seconds, "
-                f"got dt={self.dt}"
-            )
-
-    def bounds(self, m: int) -> dict[str, np.ndarray]:
-        """The four bound vectors (m,) with ±inf where absent; v bounds default to ±v_max."""
-
-        def vec(name: str, value: Any, default: float) -> np.ndarray:
-            if value is None:
-                return np.full(m, default)
-            arr = np.asarray(value, dtype=float).reshape(-1)
-            if arr.size == 1:
-                arr = np.full(m, float(arr[0]))
-            if arr.shape != (m,) or np.any(np.isnan(arr)):
-                raise ProblemError(f"{name} must have shape ({m},) without NaN, got {value!r}")
-            return arr
-
-        out = {
-            "v_lb": vec("v_lb", self.v_lb, -self.v_max),
-            "v_ub": vec("v_ub", self.v_ub, self.v_max),
-            "u_lb": vec("u_lb", self.u_lb, -np.inf),
-            "u_ub": vec("u_ub", self.u_ub, np.inf),
-        }
-        if np.any(out["v_lb"] > out["v_ub"]) or np.any(out["u_lb"] > out["u_ub"]):
-            raise ProblemError(f"empty bounds: lower must be <= upper, got {out}")
-        return out
-
-    @property
-    def has_input_bounds(self) -> bool:
-        """True when next-input bounds are set (then φ is needed per point)."""
-        return self.u_lb is not None or self.u_ub is not None
-
-    def to_json(self) -> dict[str, Any]:
-        """Settings as JSON-friendly values."""
-
-        def js(v: Any) -> Any:
-            if v is None:
-                return None
-            arr = np.asarray(v, dtype=float).reshape(-1)
-            return [float(a) if np.isfinite(a) else str(a) for a in arr]
-
-        return {
-            "gamma": repr(self.gamma) if callable(self.gamma) else float(self.gamma),
-            "v_max": float(self.v_max),
-            "p_tol": float(self.p_tol),
-            "v_lb": js(self.v_lb),
-            "v_ub": js(self.v_ub),
-            "u_lb": js(self.u_lb),
-            "u_ub": js(self.u_ub),
-            "dt": None if self.dt is None else float(self.dt),
-            "condition_set": self.condition_set,
-        }
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,9 @@ The vehicle of docs/design.md §4 (``x = (X, Y, ψ)`` in m, m, rad; ``u = (v, δ
     h_U = r_U² − ‖u‖²
     h   = −(1/β) log(Σ_i exp(−β h_i) + exp(−β h_U))        (soft-min, below every row)
 
-and the tracking integral law ``φ = (∂π/∂x) F − K (u − π(x))`` with the
-go-to-goal policy of ``safefilter.systems.VehicleGoToGoal`` (docs/design.md §1).
+and the tracking integral law ``φ = (∂π/∂x) F − K (u − π(x))``
+(``safefilter.torch_models.TorchTrackingLaw``) with the go-to-goal policy of
+``safefilter.systems.VehicleGoToGoal`` (docs/design.md §1).
 These mirror ``safefilter.systems.vehicle`` row by row (a test compares them).
 """
 
@@ -21,11 +22,11 @@ import numpy as np
 import torch
 
 from safefilter.systems.vehicle import Vehicle, VehicleGoToGoal
+from safefilter.torch_models import TorchTrackingLaw, soft_min_torch
 
 __all__ = [
     "VehicleDynamicsTorch",
     "VehicleGoToGoalTorch",
-    "TrackingLawTorch",
     "VehicleSoftMinBarrier",
     "VehicleExample",
     "vehicle_example",
@@ -67,25 +68,6 @@ class VehicleGoToGoalTorch(torch.nn.Module):
             ],
             -1,
         )
-
-
-class TrackingLawTorch(torch.nn.Module):
-    """``φ(x, u) = (∂π/∂x)(x) F(x, u) − K (u − π(x))`` (N, m), K in 1/s.
-
-    ``(∂π/∂x) F`` is a forward-mode directional derivative (``torch.func.jvp``),
-    one per row, so no Jacobian is formed.
-    """
-
-    def __init__(self, policy: Any, dynamics: Any, gain: float = 10.0) -> None:
-        super().__init__()
-        self.policy = policy
-        self.dynamics = dynamics
-        self.gain = float(gain)
-
-    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        f = self.dynamics(x, u)
-        pi, dpi = torch.func.jvp(self.policy, (x,), (f,))  # type: ignore[misc]
-        return dpi - self.gain * (u - pi)
 
 
 class VehicleSoftMinBarrier(torch.nn.Module):
@@ -130,7 +112,7 @@ class VehicleSoftMinBarrier(torch.nn.Module):
         return torch.cat([h_obs, h_u[:, None]], -1)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return -torch.logsumexp(-self.beta * self.rows(x, u), dim=-1) / self.beta
+        return soft_min_torch(self.rows(x, u), self.beta, dim=-1)
 
 
 @dataclass(frozen=True)
@@ -165,7 +147,7 @@ def vehicle_example(
     vehicle = Vehicle()
     F = VehicleDynamicsTorch(vehicle.wheelbase)
     policy = VehicleGoToGoalTorch()
-    phi = TrackingLawTorch(policy, F, gain)
+    phi = TorchTrackingLaw(policy, F, gain)
     xb = vehicle.state_box().padded(state_pad) if state_pad > 0 else vehicle.state_box()
     ub = vehicle.input_set.bounding_box().padded(input_pad)
     return VehicleExample(

@@ -1,7 +1,7 @@
 """The verification report: counts, rates, worst margins, certificates; JSON and HTML.
 
-``VerificationReport.write(out_dir)`` writes, each atomically (a temporary file
-in the same folder, then ``os.replace``):
+``VerificationReport.write(out_dir)`` writes, each atomically with mode 0644
+(``solvers.atomic_io``: a temporary file in the same folder, then ``os.replace``):
 
 - ``report.json``: every count, rate and margin, the settings, the Lipschitz
   constants with their assumptions, the certificates, the worst counterexamples,
@@ -19,12 +19,13 @@ import io
 import json
 import os
 import platform
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from solvers.atomic_io import atomic_savez, atomic_write_bytes
 
 from .checks import CHECK_DESCRIPTIONS
 from .lipschitz import LipschitzBound, _jsonable
@@ -46,21 +47,6 @@ def _version() -> str:
         import safefilter
 
         return str(getattr(safefilter, "__version__", "unknown"))
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 @dataclass(eq=False)
@@ -224,7 +210,7 @@ class VerificationReport:
     def write(self, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
         """Write report.json, report.html and counterexamples.npz into ``out_dir``.
 
-        Returns the three paths. Each file is written atomically.
+        Returns the three paths. Each file is written atomically, mode 0644.
         """
         out = Path(out_dir)
         paths = {
@@ -233,15 +219,13 @@ class VerificationReport:
             "npz": out / "counterexamples.npz",
         }
         data = json.dumps(self.to_json(), indent=2, allow_nan=False).encode()
-        _atomic_write(paths["json"], data)
+        atomic_write_bytes(paths["json"], data)
         arrays: dict[str, np.ndarray] = {}
         for c, cex in self.counterexamples.items():
             for k, v in cex.items():
                 arrays[f"{c}.{k}"] = np.asarray(v)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
-        _atomic_write(paths["npz"], buf.getvalue())
-        _atomic_write(paths["html"], self.to_html().encode())
+        atomic_savez(paths["npz"], **arrays)
+        atomic_write_bytes(paths["html"], self.to_html().encode())
         return paths
 
     # ------------------------------------------------------------------- HTML

@@ -13,7 +13,8 @@ yielding ``(start, z)`` with ``z`` a float64 array ``(c, n + m)``):
 - ``UniformSampler``: i.i.d. uniform points from a seeded generator.
 
 A chunk is generated only when it is asked for, so a 10⁷-point pass holds one
-chunk (``size × d`` floats) at a time.
+chunk (``size × d`` floats) at a time. ``make_sampler`` is the verifier's
+sampling step: the sampler a ``SamplingSettings`` describes.
 """
 
 from __future__ import annotations
@@ -28,7 +29,11 @@ import numpy as np
 
 from solvers.exceptions import ProblemError
 
+from .settings import SamplingSettings
+
 __all__ = [
+    "DEFAULT_GRID_POINTS",
+    "make_sampler",
     "ProductBox",
     "GridSampler",
     "SobolSampler",
@@ -36,6 +41,10 @@ __all__ = [
     "Sampler",
     "VerificationWarning",
 ]
+
+
+DEFAULT_GRID_POINTS = 2**17
+"""Grid size used when neither ``resolution`` nor ``samples`` is given."""
 
 
 class VerificationWarning(UserWarning):
@@ -312,3 +321,33 @@ class UniformSampler(Sampler):
         out = super().settings()
         out.update(seed=self.seed)
         return out
+
+
+def make_sampler(box: ProductBox, sampling: SamplingSettings, seed: int) -> Sampler:
+    """The points of the box that ``sampling`` asks for.
+
+    Parameters
+    ----------
+    box : ProductBox
+        The box of z = (x, u), dimension d = n + m.
+    sampling : SamplingSettings
+        ``samples`` given: a ``SobolSampler`` or ``UniformSampler`` of that many points
+        (``method``). Else a ``GridSampler`` of ``resolution`` cells per dimension; with
+        no resolution either, ``r = max(2, ⌊DEFAULT_GRID_POINTS^(1/d)⌋)`` cells per
+        dimension (r^d ≤ DEFAULT_GRID_POINTS points, except r = 2 for d > 17).
+    seed : int
+        Seed of the Sobol' scrambling or of the uniform generator.
+
+    Returns
+    -------
+    Sampler
+        ``len(sampler)`` points yielded as chunks ``(start, z (c, d))``.
+    """
+    if sampling.samples is not None:
+        if sampling.method == "sobol":
+            return SobolSampler(box, sampling.samples, seed)
+        return UniformSampler(box, sampling.samples, seed)
+    resolution = sampling.resolution
+    if resolution is None:
+        resolution = max(2, int(math.floor(DEFAULT_GRID_POINTS ** (1.0 / box.dim))))
+    return GridSampler(box, resolution)

@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads",
         type=int,
         default=1,
-        help="torch intra-op threads (default 1: fastest on a shared 2-core CPU)",
+        help="torch intra-op threads while verifying (default 1)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--refine-steps", type=int, default=300, help="Adam steps per round")
@@ -135,11 +135,21 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command; returns 0 on success, 2 on bad input."""
     args = build_parser().parse_args(argv)
 
+    from dataclasses import replace
+
     from learning.checkpoints import load_run
     from learning.data import load_dataset
     from learning.phi import LearnedPhi
+    from solvers.atomic_io import atomic_write_text
     from solvers.exceptions import SafeFilterError
-    from verification import system_labels, verify_icbf
+    from verification import (
+        CheckSettings,
+        LipschitzSettings,
+        SamplingSettings,
+        VerifySettings,
+        system_labels,
+        verify_icbf,
+    )
 
     try:
         run = load_run(args.run_dir)
@@ -157,32 +167,40 @@ def main(argv: list[str] | None = None) -> int:
     v_max = 1.0 if v_max is None else float(v_max)
     xb = system.state_box().padded(state_pad)
     ub = system.input_set.bounding_box().padded(input_pad)
+    x_box, u_box = (xb.lo, xb.hi), (ub.lo, ub.hi)
     u_set = system.input_set.bounding_box()
     labels = system_labels(system)
     out = args.out or (args.run_dir / "verification")
     command = ["safefilter", "verify", *(sys.argv[1:] if argv is None else argv)]
-    kw: dict[str, Any] = dict(
-        gamma=run.gamma,
-        v_max=v_max,
-        p_tol=args.p_tol,
-        safe=labels,
-        seed=args.seed,
-        chunk_size=args.chunk_size,
-        progress=not args.no_progress,
-        u_lb=u_set.lo,
-        u_ub=u_set.hi,
-        dt=run.dt,
-        command=command,
-        lipschitz_pairs=args.lipschitz_pairs,
-        threads=args.threads,
-    )
-    if args.samples is not None:
-        kw["samples"] = args.samples
-    else:
-        kw["resolution"] = args.resolution
     t0 = time.perf_counter()
     try:
-        report = verify_icbf(run.barrier, dynamics, phi, (xb.lo, xb.hi), (ub.lo, ub.hi), **kw)
+        settings = VerifySettings(
+            checks=CheckSettings(
+                gamma=run.gamma,
+                v_max=v_max,
+                p_tol=args.p_tol,
+                u_lb=u_set.lo,
+                u_ub=u_set.hi,
+                dt=run.dt,
+            ),
+            sampling=SamplingSettings(
+                resolution=args.resolution, samples=args.samples, chunk_size=args.chunk_size
+            ),
+            lipschitz=LipschitzSettings(pairs=args.lipschitz_pairs),
+            seed=args.seed,
+            threads=args.threads,
+            progress=not args.no_progress,
+        )
+        report = verify_icbf(
+            run.barrier,
+            dynamics,
+            phi,
+            x_box,
+            u_box,
+            settings=settings,
+            safe=labels,
+            command=command,
+        )
     except SafeFilterError as err:
         print(f"safefilter verify: {err}", file=sys.stderr)
         return 2
@@ -203,18 +221,29 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         eps = _find(run.config, "barrier_eps")
         weights = _find(run.config, "barrier_weights")
-        vkw = dict(kw)
-        vkw.update(figures=False, qp_crosscheck=0)
+        # Every refinement round: the same points and checks, no figures, no QP cross-check.
+        round_settings = replace(
+            settings, report=replace(settings.report, figures=False, qp_crosscheck=0)
+        )
 
         def verifier(h: Any) -> Any:
-            return verify_icbf(h, dynamics, phi, (xb.lo, xb.hi), (ub.lo, ub.hi), **vkw)
+            return verify_icbf(
+                h,
+                dynamics,
+                phi,
+                x_box,
+                u_box,
+                settings=round_settings,
+                safe=labels,
+                command=command,
+            )
 
         res = counterexample_loop(
             run.barrier,
             dynamics,
             phi,
-            (xb.lo, xb.hi),
-            (ub.lo, ub.hi),
+            x_box,
+            u_box,
             labels,
             data,
             gamma=run.gamma,
@@ -227,9 +256,16 @@ def main(argv: list[str] | None = None) -> int:
             verifier=verifier,
         )
         rdir = Path(out) / "refined"
-        kw_final = dict(kw)
-        kw_final["command"] = command + ["(refined)"]
-        final = verify_icbf(res.barrier, dynamics, phi, (xb.lo, xb.hi), (ub.lo, ub.hi), **kw_final)
+        final = verify_icbf(
+            res.barrier,
+            dynamics,
+            phi,
+            x_box,
+            u_box,
+            settings=settings,
+            safe=labels,
+            command=command + ["(refined)"],
+        )
         final.write(rdir)
         save_network(
             res.barrier,
@@ -250,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
             }
             for h in res.history
         ]
-        (rdir / "refinement.json").write_text(
+        atomic_write_text(
+            rdir / "refinement.json",
             json.dumps(
                 {
                     "converged": res.converged,
@@ -260,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
                 },
                 indent=2,
                 default=float,
-            )
+            ),
         )
         print(
             f"refinement: {len(res.history) - 1} rounds, best round {res.best_round}, "

@@ -1,0 +1,213 @@
+"""The checking step of ``verify_icbf``: every check at every point of a sampler, chunk by chunk.
+
+For each chunk of points ``z = (x, u)`` the barrier data ``h``, ``p = (∂h/∂u)ᵀ`` and
+``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))`` are computed in torch (``checks.evaluate_points``),
+every check of ``verification.checks`` is run on them, and the outcomes are folded
+into running counts (``checks.CheckAccumulator``). What the later steps need is kept
+as well: per grid cell the bounded-ICBF margin ``g = v_max‖p‖ − q``, h, membership
+of S and the label (for the certificates), a random subsample of g and h (for the
+report's histograms), and ``max over S of ‖v*‖ = max(q, 0)/‖p‖``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from .checks import CHECK_NAMES, CheckAccumulator, evaluate_points, run_checks
+from .samplers import GridSampler, ProductBox, Sampler, VerificationWarning
+from .settings import VerifySettings
+
+__all__ = ["SweepResult", "model_dtype", "probe_centre", "check_points", "HIST_KEEP"]
+
+HIST_KEEP = 200_000
+"""Points (about) kept, over all chunks, for the histograms of report.html."""
+
+Labels = Callable[[torch.Tensor, torch.Tensor], Any]
+
+
+@dataclass(frozen=True, eq=False)
+class SweepResult:
+    """What one pass over the sampler found.
+
+    Attributes
+    ----------
+    accumulators : dict[str, CheckAccumulator]
+        Check name -> counts, worst margin and kept counterexamples (``label_agreement``
+        only with labels).
+    total : int
+        Points checked, N.
+    points_in_S : int
+        Points where the ICBF checks apply.
+    max_correction : float
+        ``max over S of ‖v*‖ = max(q, 0)/‖p‖`` (units of u/s); 0 when S is empty.
+    cell_margin, cell_h : float32 arrays (N,) for a grid, (0,) otherwise
+        g and h at every cell centre (flat C-order grid index).
+    cell_in_S, cell_safe : bool arrays (N,) for a grid, (0,) otherwise
+        Centre in S; centre labelled safe (all False without labels).
+    hist_margin : float64 array (K,)
+        g at the subsampled points that lie in S.
+    hist_h : float64 array (K',)
+        h at the subsampled points.
+    seconds : float
+        Wall time of the pass (s).
+    """
+
+    accumulators: dict[str, CheckAccumulator]
+    total: int
+    points_in_S: int
+    max_correction: float
+    cell_margin: np.ndarray
+    cell_h: np.ndarray
+    cell_in_S: np.ndarray
+    cell_safe: np.ndarray
+    hist_margin: np.ndarray
+    hist_h: np.ndarray
+    seconds: float
+
+
+def model_dtype(h: Any) -> torch.dtype:
+    """The dtype of h's first parameter when h is a torch module with parameters, else float64."""
+    if isinstance(h, torch.nn.Module):
+        for prm in h.parameters():
+            return prm.dtype
+    return torch.float64
+
+
+def probe_centre(
+    h: Any,
+    F: Any,
+    phi: Any,
+    box: ProductBox,
+    settings: VerifySettings,
+    safe: Labels | None,
+    dtype: torch.dtype,
+) -> None:
+    """Evaluate the models once at the box centre ``z_c = (lo + hi)/2`` (1, n + m).
+
+    Raises ``ProblemError`` when a model returns the wrong shape; warns
+    (``VerificationWarning``) when h or q is not finite there.
+    """
+    checks = settings.checks
+    centre = torch.as_tensor(0.5 * (box.lo + box.hi)[None, :], dtype=dtype)
+    probe = evaluate_points(
+        h, F, phi, *box.split(centre), checks.gamma, safe, need_phi=checks.has_input_bounds
+    )
+    if not bool(torch.isfinite(probe.h).all() and torch.isfinite(probe.q).all()):
+        warnings.warn(
+            "h or q is not finite at the centre of the box", VerificationWarning, stacklevel=3
+        )
+
+
+def check_points(
+    h: Any,
+    F: Any,
+    phi: Any,
+    sampler: Sampler,
+    settings: VerifySettings,
+    safe: Labels | None,
+    dtype: torch.dtype,
+) -> SweepResult:
+    """Run every check at every point of ``sampler``, ``settings.sampling.chunk_size`` at a time.
+
+    At each point z = (x, u): ``h`` (units of h), ``p = (∂h/∂u)ᵀ`` (m,) and
+    ``q = −(∂h/∂x·F + ∂h/∂u·φ + γ(h))`` (units of h/s) by autograd, then the checks of
+    ``verification.checks`` on S (``CheckSettings.condition_set``); the bounded-ICBF
+    margin is ``g = v_max‖p‖ − q`` and the smallest sufficient correction
+    ``‖v*‖ = max(q, 0)/‖p‖`` (units of u/s).
+
+    Parameters
+    ----------
+    h, F, phi : callables of x (c, n), u (c, m)
+        Barrier (c,) or (c, 1), dynamics ẋ = F (c, n) in units of x/s, integral law
+        u̇ = φ + v (c, m) in units of u/s; torch tensors in and out.
+    sampler : Sampler
+        The N points z = (x, u) (a grid keeps per-cell arrays for the certificates).
+    settings : VerifySettings
+        ``checks`` (γ, v_max, p_tol, bounds, S), ``sampling.chunk_size``,
+        ``report.counterexamples`` (kept per check), ``seed`` (histogram subsample:
+        ``numpy.random.default_rng(seed + 1)``) and ``progress``.
+    safe : callable x, u -> bool (c,), or None
+        Ground-truth labels; adds ``label_agreement``.
+    dtype : torch.dtype
+        Dtype the points are evaluated in.
+
+    Returns
+    -------
+    SweepResult
+    """
+    checks = settings.checks
+    box = sampler.box
+    names = [c for c in CHECK_NAMES if c != "label_agreement" or safe is not None]
+    acc = {c: CheckAccumulator(c, keep=settings.report.counterexamples) for c in names}
+    total = len(sampler)
+    n_cells = total if isinstance(sampler, GridSampler) else 0
+    cell_margin = np.empty(n_cells, dtype=np.float32)
+    cell_h = np.empty(n_cells, dtype=np.float32)
+    cell_in_S = np.empty(n_cells, dtype=bool)
+    cell_safe = np.zeros(n_cells, dtype=bool)
+    chunk_size = settings.sampling.chunk_size
+    keep_per_chunk = max(1, HIST_KEEP // max(1, math.ceil(total / chunk_size)))
+    hist_rng = np.random.default_rng(settings.seed + 1)
+    hist_g: list[np.ndarray] = []
+    hist_h: list[np.ndarray] = []
+    s_count = 0
+    max_vstar = 0.0
+    bar = None
+    if settings.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, desc="verify_icbf", unit="pt", unit_scale=True, leave=False)
+    t0 = time.perf_counter()
+    for start, z in sampler.chunks(chunk_size):
+        x, u = box.split(torch.as_tensor(z, dtype=dtype))
+        batch = evaluate_points(
+            h, F, phi, x, u, checks.gamma, safe, need_phi=checks.has_input_bounds
+        )
+        res = run_checks(batch, checks)
+        count = len(batch.h)
+        for c in names:
+            acc[c].update(start, res[c], batch.x, batch.u)
+        g = res["bounded_icbf_condition"].margin
+        in_S = res["bounded_icbf_condition"].applies
+        s_count += int(in_S.sum())
+        if bool(in_S.any()):
+            # ‖v*‖ = max(q, 0)/‖p‖: the smallest v_max for which the bounded form holds.
+            pn = batch.p.norm(dim=-1)[in_S]
+            qs = torch.relu(batch.q[in_S])
+            vstar = torch.where(qs > 0, qs / pn, torch.zeros_like(qs))
+            max_vstar = max(max_vstar, float(vstar.max()))
+        if n_cells:
+            stop = start + count
+            cell_margin[start:stop] = g.float().numpy()
+            cell_h[start:stop] = batch.h.float().numpy()
+            cell_in_S[start:stop] = in_S.numpy()
+            if batch.safe is not None:
+                cell_safe[start:stop] = batch.safe.numpy()
+        sel = hist_rng.choice(count, size=min(keep_per_chunk, count), replace=False)
+        hist_g.append(g.double().numpy()[sel][in_S.numpy()[sel]])
+        hist_h.append(batch.h.double().numpy()[sel])
+        if bar is not None:
+            bar.update(count)
+    if bar is not None:
+        bar.close()
+    return SweepResult(
+        accumulators=acc,
+        total=total,
+        points_in_S=s_count,
+        max_correction=max_vstar,
+        cell_margin=cell_margin,
+        cell_h=cell_h,
+        cell_in_S=cell_in_S,
+        cell_safe=cell_safe,
+        hist_margin=np.concatenate(hist_g) if hist_g else np.zeros(0),
+        hist_h=np.concatenate(hist_h) if hist_h else np.zeros(0),
+        seconds=time.perf_counter() - t0,
+    )
