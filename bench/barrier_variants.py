@@ -19,7 +19,7 @@ trained h_θ is saved beside the result (``OUT/<tag>_barrier.pt``).
 
 Variants (``VARIANTS``, changes to the run's own training settings): ``paper``
 (none), ``long`` (1,500 epochs, no early stopping), ``epochs300`` (300 epochs,
-patience 60: today's paper preset), ``shaped`` (+ the structured target, α = 10,
+patience 60: the paper preset's schedule), ``shaped`` (+ the structured target, α = 10,
 β = 50, clipped to ±0.5, 1,500 epochs), ``softplus-shaped`` (Softplus h_θ, shaped,
 300 epochs). A result per variant is written
 to ``OUT/<variant>.json`` atomically, so a rerun skips the variants done.
@@ -38,12 +38,13 @@ from typing import Any
 import torch
 
 from learning.checkpoints import load_run, save_network
-from learning.data import angle_indices, atomic_write_json, labelled_samples, load_dataset, rng_for
-from learning.learned_filter import filter_from_run
+from learning.data import angle_indices, labelled_samples, load_dataset, rng_for
+from learning.learned_filter import filter_from_run, guard_options
 from learning.presets import Preset
 from learning.shaping import structured_target
 from learning.training import sign_accuracy, train_barrier
 from safefilter.simulation import simulate, trajectory_metrics
+from solvers.atomic_io import atomic_write_json
 
 SHAPED = {
     "barrier_shaping": 1.0,
@@ -123,8 +124,12 @@ def evaluate_variant(
         for lookahead in (False, True):
             success = collisions = colliding = 0
             for x0 in starts:
+                guards = guard_options(run.system)["guards"]
                 filt = filter_from_run(
-                    trained, mode="closed_form", gamma=gamma, lookahead_guard=lookahead
+                    trained,
+                    mode="closed_form",
+                    gamma=gamma,
+                    guards=guards if lookahead else guards[:-1],  # the look-ahead is last
                 )
                 traj = simulate(
                     run.system,

@@ -21,12 +21,13 @@ from typing import Any
 import numpy as np
 
 from learning.checkpoints import load_run
-from learning.data import atomic_write_json
 from learning.learned_filter import numpy_adapters
 from safefilter.experiments.outcomes import classify_outcome, count_outcomes
 from safefilter.filter import ICBFFilter
+from safefilter.guards import BarrierGuard, InputSetGuard
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw
 from safefilter.simulation import simulate
+from solvers.atomic_io import atomic_write_json
 
 
 def outcomes(run_dir: Path, starts: int = 100) -> dict[str, Any]:
@@ -55,8 +56,7 @@ def outcomes(run_dir: Path, starts: int = 100) -> dict[str, Any]:
                     dt=run.dt,
                     gamma=gamma,
                     mode=mode,
-                    input_set=system.input_set,
-                    barrier_guard=True,
+                    guards=[InputSetGuard(system.input_set), BarrierGuard()],
                 )
                 with np.errstate(all="ignore"):
                     traj = simulate(system, filt.step, x0, horizon=10.0, dt=run.dt)

@@ -39,6 +39,7 @@ from safefilter.filter import (
     closed_form_solution,
     non_finite_solution,
 )
+from safefilter.guards import BarrierGuard, LookaheadGuard
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw
 from safefilter.navigation.supervisor import GoalSwitchingPolicy
 from safefilter.sets import Ball
@@ -199,8 +200,8 @@ class FusedFilter:
             int(filt.lookahead_guard),
             np.ascontiguousarray(backup, dtype=float).reshape(-1),
             float(filt.lookahead_margin),
-            int(filt.GUARD_BISECTIONS),
-            int(filt.LOOKAHEAD_BISECTIONS),
+            int(getattr(filt.guard("barrier"), "bisections", BarrierGuard.bisections)),
+            int(getattr(filt.guard("lookahead"), "bisections", LookaheadGuard.bisections)),
             shift_index,
             int(filt.warm_start),
         )
@@ -260,6 +261,8 @@ class FusedFilter:
             raise ProblemError(
                 f"x must have shape ({self.n},) and u ({self.m},), got {x.shape}, {u.shape}"
             )
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+            return self.reference.step(x, u)  # the numpy filter's non-finite-input fallback
         shift = None if self._switching is None else self._switching.shift
         if shift is not None:
             shift = np.ascontiguousarray(shift, dtype=float)

@@ -18,8 +18,14 @@ from typing import Any
 import torch
 
 from safefilter.filter import ICBFFilter
+from safefilter.guards import BarrierGuard, InputSetGuard, LookaheadGuard
 from safefilter.integral_law import TrackingLaw
-from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.navigation.supervisor import (
+    DeadlockSupervisor,
+    EscapeRule,
+    GoalSwitchingPolicy,
+    StallDetector,
+)
 from safefilter.torch_models import TorchBarrier, TorchDynamics, TorchPolicy
 from solvers.exceptions import ProblemError
 
@@ -172,27 +178,26 @@ def run_barrier(run: LearnedRun, barrier: str = "network") -> Any:
 
 
 LOOKAHEAD_MARGIN = 0.25 * BARRIER_MARGIN
-"""μ of the neural h_θ's look-ahead guard (``ICBFFilter(lookahead_margin=...)``, 0.005):
+"""μ of the neural h_θ's look-ahead guard (``LookaheadGuard(margin=...)``, 0.005):
 a quarter of the margin h_θ is trained to keep on safe samples
 (``learning.training.BARRIER_MARGIN``), so the predicted state stays off the bottom of
 its wall."""
 
 
 def guard_options(system: Any, barrier: str = "network") -> dict[str, Any]:
-    """The ``ICBFFilter`` guards every learned filter runs with: U is known, so the
-    discrete step is kept in U (``input_set``) and inside {h(x, ·) ≥ 0}
-    (``barrier_guard``); the neural h_θ's wall is thinner than one step, so its
-    filter also checks the predicted state (``lookahead_guard``, backup the centre
-    of U, margin ``LOOKAHEAD_MARGIN``). ``barrier`` is one of ``BARRIERS``."""
+    """``{"guards": [...]}``: the ``ICBFFilter`` guards every learned filter runs with.
+
+    U is known, so the discrete step is kept in U (``InputSetGuard``) and inside
+    {h(x, ·) ≥ 0} (``BarrierGuard``); the neural h_θ's wall is thinner than one step,
+    so its filter also checks the predicted state (``LookaheadGuard``, backup the
+    centre of U, margin ``LOOKAHEAD_MARGIN``). ``barrier`` is one of ``BARRIERS``.
+    """
     if barrier not in BARRIERS:
         raise ProblemError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
-    network = barrier == "network"
-    return {
-        "input_set": system.input_set,
-        "barrier_guard": True,
-        "lookahead_guard": network,
-        "lookahead_margin": LOOKAHEAD_MARGIN if network else 0.0,
-    }
+    guards: list[Any] = [InputSetGuard(system.input_set), BarrierGuard()]
+    if barrier == "network":
+        guards.append(LookaheadGuard(margin=LOOKAHEAD_MARGIN))
+    return {"guards": guards}
 
 
 def filter_from_run(
@@ -207,7 +212,7 @@ def filter_from_run(
     ``barrier="structured"`` uses ``learning.shaping.StructuredBarrier`` on F_θ
     (γ₀ = STRUCTURED_GAMMA unless overridden) instead of the neural h_θ. Both run
     with the input-set and barrier guards; the neural h_θ also with the look-ahead
-    guard (``ICBFFilter(lookahead_guard=True)``, backup input the centre of U).
+    guard (``LookaheadGuard``, backup input the centre of U).
     ``compiled="float64"`` or ``"float32"`` returns the same filter with its step in
     one C call (``learning.fused_filter.fuse``; closed form and the neural h_θ only),
     else the ``ICBFFilter`` itself.
@@ -240,15 +245,24 @@ def supervised_filter_from_run(
     run: LearnedRun,
     mode: str = "closed_form",
     barrier: str = "network",
-    supervisor_options: dict[str, Any] | None = None,
+    *,
+    stall: StallDetector | None = None,
+    escape: EscapeRule | None = None,
     compiled: str | None = None,
     **filter_options: Any,
 ) -> DeadlockSupervisor:
     """``filter_from_run`` under the deadlock supervisor: a controller ``(x, u) ->
     (u_next, info)`` whose escapes move π_θ's goal by shifting its position input
     (``GoalSwitchingPolicy``) and whose escape rollouts run on F_θ (the filter's own
-    model). ``supervisor_options`` go to ``DeadlockSupervisor``; ``compiled`` as in
-    ``filter_from_run``; call ``reset()`` between trajectories."""
+    model). ``stall`` and ``escape`` configure ``DeadlockSupervisor`` (None: its
+    defaults), e.g. ``escape=EscapeRule(rollouts_per_call=2)``; ``compiled`` and
+    ``filter_options`` as in ``filter_from_run``; call ``reset()`` between
+    trajectories."""
+    if "supervisor_options" in filter_options:
+        raise ProblemError(
+            "supervised_filter_from_run takes the supervisor's options as stall= "
+            "(a StallDetector) and escape= (an EscapeRule), not supervisor_options="
+        )
     filt = filter_from_run(run, mode=mode, barrier=barrier, **filter_options)
     policy = GoalSwitchingPolicy.for_system(filt.law.policy, run.system)
     filt.law = TrackingLaw(policy, filt.dynamics, run.gain)
@@ -256,4 +270,4 @@ def supervised_filter_from_run(
         from .fused_filter import fuse
 
         filt = fuse(filt, compiled)
-    return DeadlockSupervisor(run.system, filt, policy, dt=run.dt, **(supervisor_options or {}))
+    return DeadlockSupervisor(run.system, filt, policy, dt=run.dt, stall=stall, escape=escape)

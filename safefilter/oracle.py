@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from .filter import ICBFFilter
+from .guards import BarrierGuard, InputSetGuard
 from .integral_law import TrackingLaw
 
 __all__ = ["oracle_filter"]
@@ -34,6 +35,5 @@ def oracle_filter(
         dt=dt,
         gamma=gamma,
         mode="qp",
-        input_set=system.input_set,
-        barrier_guard=True,
+        guards=[InputSetGuard(system.input_set), BarrierGuard()],
     )

@@ -7,11 +7,11 @@ Shapes: state x (n,), input u (m,); batched variants accept (N, n), (N, m).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Dynamics", "Barrier", "BarrierRows", "IntegralLaw", "ClassK", "Policy"]
+__all__ = ["Dynamics", "Barrier", "BarrierRows", "IntegralLaw", "ClassK", "Policy", "System"]
 
 
 @runtime_checkable
@@ -59,3 +59,42 @@ class ClassK(Protocol):
     """Extended class-K∞ function γ: R -> R, γ(0) = 0, strictly increasing."""
 
     def __call__(self, h: np.ndarray) -> np.ndarray: ...
+
+
+@runtime_checkable
+class System(Protocol):
+    """A plant for ``simulate`` and ``trajectory_metrics``: a position goal among obstacles.
+
+    Attributes
+    ----------
+    state_dim : int
+        n.
+    input_dim : int
+        m.
+    input_set : Box or Ball
+        U ⊂ Rᵐ (``trajectory_metrics`` counts steps with u outside it).
+    obstacles : Obstacles
+        Balls in position space (``safefilter.systems.Obstacles``: ``centers`` (M, d)
+        m, ``radii`` (M,) m); ``trajectory_metrics`` counts steps inside one.
+    goal : (d,) array
+        Goal position (m); ``simulate`` stops within ``goal_tolerance`` of it.
+    """
+
+    @property
+    def state_dim(self) -> int: ...
+    @property
+    def input_dim(self) -> int: ...
+    @property
+    def input_set(self) -> Any: ...
+    @property
+    def obstacles(self) -> Any: ...
+    @property
+    def goal(self) -> np.ndarray: ...
+
+    def dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """ẋ = F(x (n,), u (m,)) -> (n,), the true plant."""
+        ...
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        """The position part (..., d) of states x (..., n), in metres."""
+        ...

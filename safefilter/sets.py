@@ -43,6 +43,15 @@ class Box:
         """Dimension d."""
         return int(self.lo.size)
 
+    @property
+    def center(self) -> np.ndarray:
+        """The centre ``(lo + hi) / 2`` (d,)."""
+        return 0.5 * (self.lo + self.hi)
+
+    def project(self, z: Any) -> np.ndarray:
+        """The nearest point of the box to z (..., d): ``clip(z, lo, hi)``."""
+        return np.clip(np.asarray(z, dtype=float), self.lo, self.hi)
+
     def contains(self, z: Any) -> np.ndarray:
         """Membership of z (..., d) -> bool (...)."""
         z = np.asarray(z, dtype=float)
@@ -103,6 +112,14 @@ class Ball:
         g /= np.linalg.norm(g, axis=1, keepdims=True)
         r = self.radius * rng.uniform(size=(n, 1)) ** (1.0 / self.dim)
         return self.center + r * g
+
+    def project(self, z: Any) -> np.ndarray:
+        """The nearest point of the ball to z (..., d) (radial projection outside)."""
+        z = np.asarray(z, dtype=float)
+        d = z - self.center
+        norm = np.linalg.norm(d, axis=-1, keepdims=True)
+        scale = np.where(norm > self.radius, self.radius / np.maximum(norm, 1e-300), 1.0)
+        return self.center + d * scale
 
     def bounding_box(self) -> Box:
         """The smallest axis-aligned box holding the ball."""

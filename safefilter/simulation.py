@@ -20,6 +20,7 @@ import numpy as np
 from solvers.exceptions import ProblemError
 
 from .integrators import rk4_step
+from .protocols import System
 
 __all__ = ["Trajectory", "Metrics", "simulate", "trajectory_metrics"]
 
@@ -70,7 +71,7 @@ class Metrics:
 
 
 def simulate(
-    system: Any,
+    system: System,
     controller: Controller,
     x0: Any,
     u0: Any = None,
@@ -83,6 +84,8 @@ def simulate(
 ) -> Trajectory:
     """Run the closed loop from ``x0`` for ``horizon`` seconds at control period ``dt``.
 
+    ``system`` follows the ``System`` protocol (``safefilter.protocols.System``: its
+    ``dynamics`` is the plant, ``position`` and ``goal`` decide when it arrived).
     ``controller(x, u)`` gets the state and the input applied last step and
     returns the next input (applied over the coming step). ``u0`` defaults to
     zero, which lies in U for every system here. The plant takes ``substeps``
@@ -143,13 +146,14 @@ def _weight_matrix(name: str, value: Any, dim: int) -> np.ndarray:
 
 
 def trajectory_metrics(
-    system: Any,
+    system: System,
     traj: Trajectory,
     Q: Any = None,
     R: Any = 0.1,
     input_tolerance: float = 1e-9,
 ) -> Metrics:
-    """Metrics of one trajectory; Q defaults to I, R to 0.1·I (docs/design.md §5)."""
+    """Metrics of one trajectory of a ``System``; Q defaults to I, R to 0.1·I
+    (docs/design.md §5)."""
     n, m = system.state_dim, system.input_dim
     Qm = _weight_matrix("Q", 1.0 if Q is None else Q, n)
     Rm = _weight_matrix("R", R, m)

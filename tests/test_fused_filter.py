@@ -23,6 +23,7 @@ from learning.networks import BarrierNet, DynamicsNet, PolicyNet  # noqa: E402
 from learning.shaping import StructuredBarrier  # noqa: E402
 from safefilter.class_k import CubicClassK  # noqa: E402
 from safefilter.filter import ICBFFilter  # noqa: E402
+from safefilter.guards import BarrierGuard, InputSetGuard, LookaheadGuard  # noqa: E402
 from safefilter.integral_law import SimpleTrackingLaw, TrackingLaw  # noqa: E402
 from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy  # noqa: E402
 from safefilter.sets import Ball  # noqa: E402
@@ -66,17 +67,28 @@ def _parts(
     return NumpyDynamics(dyn), NumpyPolicy(pol), NumpyBarrier(bar)
 
 
-def _filter(F: Any, pi: Any, h: Any, law: str = "tracking", **options: Any) -> ICBFFilter:
+def _filter(
+    F: Any,
+    pi: Any,
+    h: Any,
+    law: str = "tracking",
+    *,
+    input_set: Any = "ball",
+    barrier_guard: bool = True,
+    lookahead_guard: bool = True,
+    lookahead_margin: float = 0.005,
+    **options: Any,
+) -> ICBFFilter:
+    """The reference filter; the guard flags pick its guards (all three by default)."""
     tracking = TrackingLaw(pi, F, 10.0) if law == "tracking" else SimpleTrackingLaw(pi, 10.0)
-    opts: dict[str, Any] = dict(
-        dt=0.1,
-        gamma=1.0,
-        mode="closed_form",
-        input_set=Ball(np.zeros(M), 0.5),
-        barrier_guard=True,
-        lookahead_guard=True,
-        lookahead_margin=0.005,
-    )
+    guards: list[Any] = []
+    if input_set is not None:
+        guards.append(InputSetGuard(Ball(np.zeros(M), 0.5) if input_set == "ball" else input_set))
+    if barrier_guard:
+        guards.append(BarrierGuard())
+    if lookahead_guard:
+        guards.append(LookaheadGuard(margin=lookahead_margin))
+    opts: dict[str, Any] = dict(dt=0.1, gamma=1.0, mode="closed_form", guards=guards)
     opts.update(options)
     return ICBFFilter(F, h, tracking, **opts)
 
@@ -138,7 +150,7 @@ def test_fused_step_matches_numpy_filter(config: str) -> None:
         before = fused.passes()
         _assert_same_step(ref, fused, x, u)
         after = fused.passes()
-        bisected += after["h values"] - before["h values"] >= ref.GUARD_BISECTIONS
+        bisected += after["h values"] - before["h values"] >= BarrierGuard.bisections
         backed_off += after["F values"] - before["F values"] >= 3
     # the guards' bisections were exercised, not only the plain step
     if config in ("all guards", "barrier guard only"):
@@ -222,8 +234,8 @@ def test_fused_follows_goal_switching_shift_and_supervisor() -> None:
 @pytest.mark.parametrize("config", ["all guards", "barrier guard only"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_fused_non_finite_state_falls_back_like_numpy(config: str, bad: float) -> None:
-    """A NaN or inf in x reaches every network (ReLU keeps NaN, as np.maximum does): the
-    same fallback, status, guard flag and next input as the numpy filter."""
+    """A NaN or inf in x: the same fallback (the input held), status, guard flag and
+    next input as the numpy filter."""
     F, pi, h = _parts()
     ref = _filter(F, pi, h, **CONFIGS[config])
     fused = fuse(ref)
@@ -309,7 +321,7 @@ def test_warm_started_guards_match_plain_bisection_with_fewer_passes() -> None:
     for x, u in _points(150, 0):
         before = probe.passes()["h values"]
         probe.step(x, u)
-        if probe.passes()["h values"] - before >= probe.reference.GUARD_BISECTIONS:
+        if probe.passes()["h values"] - before >= BarrierGuard.bisections:
             break
     else:
         raise AssertionError("no point where the barrier guard bisects")
@@ -335,7 +347,7 @@ def test_fused_reset_forgets_the_warm_start() -> None:
     for x, u in _points(150, 0):
         before = fused.passes()["h values"]
         fused.step(x, u)
-        if fused.passes()["h values"] - before >= fused.reference.GUARD_BISECTIONS:
+        if fused.passes()["h values"] - before >= BarrierGuard.bisections:
             break
 
     def cost() -> int:

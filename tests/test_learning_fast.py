@@ -205,11 +205,12 @@ def test_guard_options_pick_the_lookahead_for_the_neural_barrier_only() -> None:
     from solvers.exceptions import ProblemError
 
     veh = sf.Vehicle()
-    neural, structured = guard_options(veh, "network"), guard_options(veh, "structured")
-    assert neural["lookahead_guard"] and not structured["lookahead_guard"]
-    assert neural["barrier_guard"] and structured["barrier_guard"]
-    assert neural["input_set"].radius == veh.input_radius
-    assert neural["lookahead_margin"] > 0.0 and structured["lookahead_margin"] == 0.0
+    neural = {g.name: g for g in guard_options(veh, "network")["guards"]}
+    structured = {g.name: g for g in guard_options(veh, "structured")["guards"]}
+    assert set(neural) == {"input_set", "barrier", "lookahead"}
+    assert set(structured) == {"input_set", "barrier"}
+    assert neural["input_set"].input_set.radius == veh.input_radius
+    assert neural["lookahead"].margin > 0.0 and neural["lookahead"].backup_input is None
     with pytest.raises(ProblemError, match="barrier must be one of"):
         guard_options(veh, "neural")
 
