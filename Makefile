@@ -1,4 +1,5 @@
-# Two commands set up a fresh machine: `make demo` and `make test`.
+# Two commands set up a fresh machine: `make demo` and `make test`
+# (lint, typecheck, the documentation's strict build and the tests).
 # Each creates .venv when it is missing or older than pyproject.toml.
 PYTHON ?= python3
 VENV := .venv
@@ -10,7 +11,7 @@ OUT ?= out
 # Installed without their declared dependencies (see pyproject.toml, extra "baselines").
 NO_DEPS_BASELINES := extremitypathfinder==2.7.2 gym-collision-avoidance==0.0.3
 
-.PHONY: demo test lint typecheck pytest bench clean
+.PHONY: demo test lint typecheck docs pytest bench clean
 
 $(VENV)/.stamp-demo: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,7 +21,7 @@ $(VENV)/.stamp-demo: pyproject.toml
 	touch $@
 
 $(VENV)/.stamp-dev: pyproject.toml $(VENV)/.stamp-demo
-	$(PIP) install -q -e '.[qp,plot,learning,dev,baselines]'
+	$(PIP) install -q -e '.[qp,plot,learning,gym,docs,dev,baselines]'
 	$(PIP) install -q --no-deps $(NO_DEPS_BASELINES)
 	touch $@
 
@@ -34,10 +35,13 @@ lint: $(VENV)/.stamp-dev
 typecheck: $(VENV)/.stamp-dev
 	$(VENV)/bin/mypy solvers safefilter learning verification
 
+docs: $(VENV)/.stamp-dev
+	$(VENV)/bin/mkdocs build --strict --site-dir $(OUT)/site
+
 pytest: $(VENV)/.stamp-dev
 	$(PY) -m pytest
 
-test: lint typecheck pytest
+test: lint typecheck docs pytest
 
 bench: $(VENV)/.stamp-dev
 	$(PY) bench/run.py --out $(OUT)/bench

@@ -18,22 +18,16 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 import safefilter as sf
 import solvers
 from solvers import ICBFProblem, closed_form, solve
-
-try:
-    from tqdm import tqdm
-except ImportError:  # pragma: no cover - tqdm ships with the plot extra
-
-    def tqdm(x, **_):  # type: ignore[no-redef]
-        return x
+from solvers.atomic_io import atomic_write_text
 
 
 def sequence(m: int, extended: bool, n: int, seed: int = 0) -> list[ICBFProblem]:
@@ -210,23 +204,15 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--calls", type=int, default=2000)
     args = ap.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
     result = bench(args.calls)
     md = to_markdown(result)
-    _atomic_write(args.out / "bench.json", json.dumps(result, indent=2))
-    _atomic_write(args.out / "bench.md", md + "\n")
+    atomic_write_text(args.out / "bench.json", json.dumps(result, indent=2))
+    atomic_write_text(args.out / "bench.md", md + "\n")
     print(md)
     print(f"\nwrote {args.out / 'bench.md'} and {args.out / 'bench.json'}")
     return 0

@@ -9,7 +9,7 @@ imports torch.
 from __future__ import annotations
 
 from .checkpoints import LearnedRun, load_network, load_run, save_network
-from .data import generate_data, load_dataset, make_system
+from .data import generate_data, load_dataset
 from .fused_filter import fuse, fused_available
 from .learned_filter import filter_from_modules, filter_from_run, supervised_filter_from_run
 from .losses import barrier_loss, one_step_loss, rk4_torch
@@ -41,7 +41,6 @@ __all__ = [
     "load_dataset",
     "load_network",
     "load_run",
-    "make_system",
     "one_step_loss",
     "policy_derivative",
     "rk4_torch",

@@ -17,7 +17,6 @@ file and the fix.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,9 +24,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from solvers.atomic_io import atomic_write, atomic_write_json
 from solvers.exceptions import ProblemError
 
-from .data import atomic_write_json, package_version, system_from_spec
+from .data import package_version, system_from_spec
 from .networks import build_network
 from .phi import LearnedPhi
 
@@ -55,12 +55,9 @@ def save_network(module: nn.Module, path: Path | str, info: dict[str, Any] | Non
     Both are written atomically. Returns the ``.pt`` path.
     """
     stem = _stem(path)
-    stem.parent.mkdir(parents=True, exist_ok=True)
     pt = stem.with_suffix(".pt")
-    tmp = pt.with_name(f".{pt.name}.{os.getpid()}.tmp")
     state = {k: v.detach().cpu() for k, v in module.state_dict().items()}
-    torch.save(state, tmp)
-    os.replace(tmp, pt)
+    atomic_write(pt, lambda fh: torch.save(state, fh))
     arch = module.architecture()  # type: ignore[operator]
     normalization = {k: v.tolist() for k, v in state.items() if not k.startswith("mlp.")}
     atomic_write_json(

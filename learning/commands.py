@@ -1,7 +1,7 @@
 """``safefilter datagen | train | simulate SYSTEM``: the learning pipeline's CLI steps.
 
-``main(argv)`` takes ``argv[0]`` in ``datagen | train | simulate``, then
-``SYSTEM [--preset small|paper|paper-input] [--out DIR] [--seed S]``. Each step reads the
+``main(argv)`` takes ``argv[0]`` in ``datagen | train | simulate``, then that step's
+options (``safefilter STEP --help``; ``build_parser(step)``). Each step reads the
 previous one's outputs from the run folder (default ``runs/SYSTEM-PRESET``).
 """
 
@@ -13,28 +13,60 @@ import sys
 import time
 from pathlib import Path
 
+from safefilter.cli import (
+    add_out_option,
+    add_progress_option,
+    add_seed_option,
+    add_workers_option,
+    command_parser,
+)
 from solvers.exceptions import SafeFilterError
 
 from .presets import PRESETS
 
-__all__ = ["main", "STEPS"]
+__all__ = ["main", "STEPS", "build_parser"]
 
 STEPS = ("datagen", "train", "simulate")
 
+_DESCRIPTIONS = {
+    "datagen": "Write a run folder's run.json and the data sets D_F, D_c, D_h and D_h_test\n"
+    "(resumable: the shards already on disk are kept).",
+    "train": "Train F_θ, π_θ and h_θ on a run folder's data (networks already trained\n"
+    "are kept unless --force).",
+    "simulate": "Closed loops of the learned filter and the oracle from a trained run\n"
+    "folder; writes metrics.json and the figures.",
+}
 
-def _parser(step: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=f"safefilter {step}", description=f"learning pipeline step: {step}"
-    )
+
+def _add_run_options(p: argparse.ArgumentParser, preset_help: str) -> None:
+    """SYSTEM, --preset and --out: which run folder a step works on."""
     p.add_argument("system", help="vehicle, quadrotor, quadrotor_pendulum, double_integrator")
-    p.add_argument("--preset", default="small", choices=sorted(PRESETS))
-    p.add_argument("--out", type=Path, default=None, help="run folder (runs/SYSTEM-PRESET)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2, help="data-generation processes (<= 2)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--device", default=None, help="torch device (default: cuda if present)")
-    p.add_argument("--force", action="store_true", help="train: retrain networks on disk")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    p.add_argument("--preset", default="small", choices=sorted(PRESETS), help=preset_help)
+    add_out_option(p, None, "run folder (default: runs/SYSTEM-PRESET)")
+
+
+def _add_threads_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+
+
+def build_parser(step: str) -> argparse.ArgumentParser:
+    """The parser of one step, with only that step's options."""
+    if step not in STEPS:
+        raise ValueError(f"unknown step {step!r}; expected one of {STEPS}")
+    p = command_parser(step, _DESCRIPTIONS[step])
+    if step == "datagen":
+        _add_run_options(p, "data, training and evaluation settings")
+        add_seed_option(p, "seed of every random draw of the run")
+        add_workers_option(p, "data generation")
+    else:
+        _add_run_options(p, "names the default run folder; the settings come from its run.json")
+        _add_threads_option(p)
+        if step == "train":
+            p.add_argument(
+                "--device", default=None, help="torch device (default: cuda if present, else cpu)"
+            )
+            p.add_argument("--force", action="store_true", help="retrain networks on disk")
+    add_progress_option(p)
     return p
 
 
@@ -43,17 +75,17 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in STEPS:
         print(
-            f"usage: safefilter {{{'|'.join(STEPS)}}} SYSTEM [--preset small|paper|paper-input] "
-            "[--out DIR] [--seed S]",
+            f"usage: safefilter {{{'|'.join(STEPS)}}} SYSTEM [options]; "
+            "'safefilter STEP --help' lists a step's options",
             file=sys.stderr,
         )
         return 2
     step = args[0]
-    opts = _parser(step).parse_args(args[1:])
+    opts = build_parser(step).parse_args(args[1:])
     out = opts.out if opts.out is not None else Path("runs") / f"{opts.system}-{opts.preset}"
     import torch
 
-    if opts.threads is not None:
+    if getattr(opts, "threads", None) is not None:
         torch.set_num_threads(max(1, opts.threads))
     from . import pipeline
     from .checkpoints import read_run_config
@@ -63,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if step == "datagen":
             paths = pipeline.datagen_step(
-                opts.system, opts.preset, out, opts.seed, min(max(opts.workers, 1), 2), progress
+                opts.system, opts.preset, out, opts.seed, opts.workers, progress
             )
             for name, path in paths.items():
                 print(f"{name}: {path}")

@@ -3,7 +3,7 @@
 docs/design.md §3. Every data set is generated in shards, each from its own seed
 ``SeedSequence([seed, stream, shard])``, so the result is the same for a seed
 whatever the number of worker processes. Shards are ``.npz`` files written
-atomically (temp file + ``os.replace``) under ``DATA_DIR/shards/NAME/``; a rerun
+atomically (``solvers.atomic_io``) under ``DATA_DIR/shards/NAME/``; a rerun
 skips the shards already on disk and the merged file when its metadata match.
 
 - **D_F** ``states`` (N, K+1, n), ``inputs`` (N, K, m): the true system
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 import warnings
 from collections.abc import Callable
@@ -38,6 +37,8 @@ import numpy as np
 from safefilter.integrators import rk4_step
 from safefilter.systems.base import position_index
 from safefilter.systems.obstacles import Obstacles
+from safefilter.systems.registry import make_system
+from solvers.atomic_io import atomic_savez, atomic_write_json
 from solvers.exceptions import ProblemError
 
 from .presets import DataSettings, Preset, get_preset
@@ -45,7 +46,6 @@ from .presets import DataSettings, Preset, get_preset
 __all__ = [
     "DATASETS",
     "DataWarning",
-    "make_system",
     "system_spec",
     "system_from_spec",
     "angle_indices",
@@ -60,8 +60,6 @@ __all__ = [
     "label_safe",
     "generate_data",
     "load_dataset",
-    "atomic_savez",
-    "atomic_write_json",
     "package_version",
 ]
 
@@ -96,34 +94,6 @@ def rng_for(seed: int, stream: str, *index: int) -> np.random.Generator:
 
 
 # ----------------------------------------------------------------------------- systems
-def make_system(name: str, obstacles: Obstacles | None = None, seed: int = 0) -> Any:
-    """A system by name, via ``safefilter.systems.registry`` when present.
-
-    Without the registry, ``"vehicle"`` and ``"double_integrator"`` are built here.
-    ``obstacles`` replaces the system's default layout.
-    """
-    registry_make: Any
-    try:
-        from safefilter.systems.registry import make_system as registry_make
-    except ImportError:
-        registry_make = None
-    if registry_make is not None:
-        system = registry_make(name, seed=seed)
-    elif name == "vehicle":
-        from safefilter.systems.vehicle import Vehicle
-
-        system = Vehicle()
-    elif name == "double_integrator":
-        from safefilter.systems.double_integrator import DoubleIntegrator
-
-        system = DoubleIntegrator()
-    else:
-        raise ProblemError(f"unknown system {name!r} (safefilter.systems.registry is missing)")
-    if obstacles is not None:
-        system = replace(system, obstacles=obstacles)
-    return system
-
-
 def system_spec(system: Any) -> dict[str, Any]:
     """JSON description of a system: name and obstacle layout."""
     return {
@@ -406,25 +376,6 @@ def labelled_samples(
 
 
 # ----------------------------------------------------------------------------- files
-def atomic_savez(path: Path, **arrays: np.ndarray) -> None:
-    """``np.savez_compressed`` to a temp file next to ``path``, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, data: Any) -> None:
-    """JSON to a temp file next to ``path``, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
 def load_dataset(path: Path | str) -> dict[str, np.ndarray]:
     """The arrays of a data set ``.npz``; a missing or corrupt file raises ProblemError."""
     path = Path(path)
@@ -521,7 +472,8 @@ def generate_data(
     preset : Preset or name
     seed : int
     workers : int
-        Local worker processes (at most 2 here); 1 runs in this process.
+        Local worker processes (spawned; at most one per shard still to make); 1 runs in
+        this process. The data are the same for every count.
     progress : bool
         Show a tqdm bar per data set.
 
@@ -673,7 +625,7 @@ def _run_shards(todo: list[_Shard], total: int, workers: int, progress: bool, na
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # the parent may hold torch threads: never fork
-        with ProcessPoolExecutor(max_workers=min(workers, 2, len(todo)), mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
             futures = [pool.submit(_make_shard, s) for s in todo]
             for fut in as_completed(futures):
                 fut.result()

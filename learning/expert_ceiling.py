@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 
 from safefilter.integrators import rk4_step
+from solvers.atomic_io import atomic_write_json
 
 from .checkpoints import load_run
-from .data import atomic_write_json, rng_for
+from .data import rng_for
 from .presets import Preset
 
 __all__ = ["saturate", "goal_reaching", "expert_ceiling", "main"]

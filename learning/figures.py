@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from solvers.atomic_io import save_figure
+
 from .data import position_indices, random_input_trajectories, rng_seed
 from .losses import rk4_torch
 from .presets import DataSettings
@@ -97,8 +99,7 @@ def figure_rollouts(
         xlabel="t (s)", ylabel="position error", yscale="log", title="neural-ODE position error"
     )
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120, bbox_inches=None)
     plt.close(fig)
     return path
 
@@ -172,8 +173,7 @@ def figure_barrier(
     )
     ax1.set(xlabel="u₁", ylabel="u₂", title=f"h_θ on the u-plane at x = {np.round(x0, 2).tolist()}")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120, bbox_inches=None)
     plt.close(fig)
     return path
 
@@ -194,7 +194,6 @@ def figure_closed_loop(system: Any, trajectories: list[Any], path: Path, title: 
     ax.set(xlabel="position 1", ylabel="position 2", title=title)
     ax.set_aspect("equal")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120, bbox_inches=None)
     plt.close(fig)
     return path

@@ -26,7 +26,9 @@ from safefilter.filter import ICBFFilter
 from safefilter.navigation.supervisor import DeadlockSupervisor, GoalSwitchingPolicy
 from safefilter.oracle import oracle_filter
 from safefilter.simulation import simulate, trajectory_metrics
+from safefilter.systems.registry import make_system
 from safefilter.torch_models import TorchPolicy
+from solvers.atomic_io import atomic_write_json
 from solvers.exceptions import ProblemError
 
 from .checkpoints import LearnedRun, load_run, read_run_config, write_run_config
@@ -34,7 +36,6 @@ from .data import (
     generate_data,
     labelled_samples,
     load_dataset,
-    make_system,
     nominal_policy,
     package_version,
     rng_for,
@@ -259,8 +260,6 @@ def evaluate_controllers(
 
 def simulate_step(out: Path, progress: bool = True, figures: bool = True) -> dict[str, Any]:
     """Closed loop, model checks, metrics.json and figures for a trained run folder."""
-    from .data import atomic_write_json
-
     out = Path(out)
     run = load_run(out)
     config = run.config
@@ -383,8 +382,6 @@ def run_pipeline(
     timings["total_s"] = time.perf_counter() - t0
     metrics["timings"] = timings
     metrics["training"] = train_summary
-    from .data import atomic_write_json
-
     atomic_write_json(out / "metrics.json", metrics)
     if verbose:
         print(format_table(metrics))

@@ -377,7 +377,7 @@ PRESETS: dict[str, Preset] = {
     # docs/design.md §3's sizes, except D_h: [choice] 100,000 labelled samples instead of
     # 10,000. Measured on the vehicle (paper loss, same F_θ and π_θ): 10,000 samples
     # give h_θ 97.5% held-out sign accuracy (98.2% after 1,500 epochs: it overfits
-    # from epoch ~170), 100,000 give 99.5%, the learning issue's target.
+    # from epoch ~170), 100,000 give 99.5%.
     #
     # [choice] Both presets label a position safe only with 3 cm of clearance
     # (state_margin). A hinge-trained h_θ places its zero level set within ~1–2 cm of
@@ -398,9 +398,9 @@ PRESETS: dict[str, Preset] = {
             patience=60,
             # [choice] h_θ trains all its epochs and keeps the epoch with the best
             # validation sign accuracy: with the rotation-augmented π_θ the lowest
-            # validation loss came at epoch 145 (patience 60 stopped at 206, 300
-            # epochs kept the same one): 99.45% held-out accuracy, and the learned
-            # vehicle touched an obstacle once.
+            # validation loss comes at epoch ~145 (patience 60 stops at ~206) with
+            # 99.45% held-out accuracy, and that h_θ let the learned vehicle touch an
+            # obstacle once.
             barrier_patience=300,
             barrier_select="accuracy",
             policy_rotation_copies=3,
@@ -411,7 +411,7 @@ PRESETS: dict[str, Preset] = {
 # [choice] The paper preset with an expert that keeps the input set (obstacles still
 # ignored). Measured on the vehicle with π_θ's radial saturation: π_θ reached the goal
 # in free space from 73/100 starts instead of 30/100; with the steering-first
-# saturation (today's default) the two presets are level: 80/100 and 79/100
+# saturation (the default) the two presets are level: 80/100 and 79/100
 # (``python -m learning.expert_ceiling RUN``).
 PRESETS["paper-input"] = PRESETS["paper"].replace(
     name="paper-input", data={"expert_input_set": True}

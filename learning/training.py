@@ -22,7 +22,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,11 +31,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from solvers.atomic_io import atomic_write_json, atomic_write_text
 from solvers.exceptions import ProblemError
 
 from .augment import has_rotation_symmetry, rotated_copies
 from .checkpoints import load_network, save_network
-from .data import angle_indices, atomic_write_json, load_dataset, rng_for
+from .data import angle_indices, load_dataset, rng_for
 from .losses import barrier_loss, one_step_loss, rk4_torch
 from .networks import BarrierNet, DynamicsNet, PolicyNet
 from .phi import LearnedPhi
@@ -101,10 +101,7 @@ class TrainingLog:
         writer = csv.DictWriter(buf, fieldnames=keys)
         writer.writeheader()
         writer.writerows(self.rows)
-        path = directory / f"{self.name}_log.csv"
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(buf.getvalue())
-        os.replace(tmp, path)
+        atomic_write_text(directory / f"{self.name}_log.csv", buf.getvalue())
         atomic_write_json(
             directory / f"{self.name}_log.json", {"summary": self.summary(), "epochs": self.rows}
         )

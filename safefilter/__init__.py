@@ -8,8 +8,10 @@ nor casadi.
 
 from __future__ import annotations
 
+from . import _packaging  # noqa: F401  # isort: skip
 from solvers.exceptions import (
     InfeasibleError,
+    MissingDependencyError,
     ProblemError,
     SafeFilterError,
     SolverError,
@@ -19,11 +21,14 @@ from solvers.exceptions import (
 from .cbf import cbf_row
 from .class_k import CubicClassK, LinearClassK
 from .filter import FilterResult, ICBFFilter
+from .guards import BarrierGuard, InputSetGuard, LookaheadGuard
 from .icbf import p_q, soft_min
 from .integral_law import SimpleTrackingLaw, TrackingLaw, policy_jacobian
 from .integrators import euler_step, rk4_step
 from .oracle import oracle_filter
-from .protocols import Barrier, BarrierRows, ClassK, Dynamics, IntegralLaw, Policy
+from .plugins import FunctionBarrier, check_gradients
+from .protocols import Barrier, BarrierRows, ClassK, Dynamics, IntegralLaw, Policy, System
+from .qp_options import QPOptions
 from .sets import Ball, Box
 from .simulation import Metrics, Trajectory, simulate, trajectory_metrics
 from .systems import (
@@ -45,6 +50,7 @@ __all__ = [
     "AdaptiveCruiseControl",
     "Ball",
     "Barrier",
+    "BarrierGuard",
     "BarrierRows",
     "Box",
     "ClassK",
@@ -52,20 +58,26 @@ __all__ = [
     "DoubleIntegrator",
     "Dynamics",
     "FilterResult",
+    "FunctionBarrier",
     "ICBFFilter",
     "InfeasibleError",
+    "InputSetGuard",
     "IntegralLaw",
     "LinearClassK",
+    "LookaheadGuard",
     "Metrics",
+    "MissingDependencyError",
     "Obstacles",
     "Policy",
     "Quadrotor",
     "QuadrotorPendulum",
     "ProblemError",
+    "QPOptions",
     "SafeFilterError",
     "SimpleTrackingLaw",
     "SolverError",
     "SolverNotFoundError",
+    "System",
     "TrackingLaw",
     "Trajectory",
     "Vehicle",
@@ -73,6 +85,7 @@ __all__ = [
     "VehicleGoToGoal",
     "__version__",
     "cbf_row",
+    "check_gradients",
     "euler_step",
     "make_system",
     "p_q",

@@ -3,15 +3,32 @@
 Only this module (and the command modules it alone calls) imports across the
 four packages. Each subcommand's module exposes ``main(argv) -> int`` and is
 imported lazily, so ``safefilter --help`` stays fast and torch is loaded only
-by the commands that need it.
+by the commands that need it. Each subcommand builds its own parser
+(``build_parser``) from the option helpers below, so an option is spelled,
+defaulted and documented the same way in every command that has it.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib
+import os
 import sys
+from pathlib import Path
+from typing import Any
 
-__all__ = ["main", "COMMANDS"]
+__all__ = [
+    "COMMANDS",
+    "HelpFormatter",
+    "add_out_option",
+    "add_progress_option",
+    "add_seed_option",
+    "add_workers_option",
+    "command_parser",
+    "default_workers",
+    "main",
+    "positive_int",
+]
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": (
@@ -25,10 +42,83 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "solvers": ("safefilter.commands.solver_study", "QP solver comparison study"),
     "benchmark": ("safefilter.commands.benchmark", "the paper's Tables 1–2 against baselines"),
 }
+"""Subcommand name → (module with ``main(argv)``, one-line description)."""
+
+STEP_COMMANDS = ("datagen", "train", "simulate")
+"""The commands whose ``main`` takes the command name as ``argv[0]``."""
+
+
+# ------------------------------------------------------------------ option helpers
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Descriptions kept as written; every option's help ends with its default, except
+    flags and options whose default is None (their help text says what None means)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or isinstance(action.default, bool):
+            return action.help
+        return super()._get_help_string(action)
+
+
+def command_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
+    """An argument parser for ``safefilter PROG`` with ``HelpFormatter``."""
+    return argparse.ArgumentParser(
+        prog=f"safefilter {prog}", description=description, formatter_class=HelpFormatter
+    )
+
+
+def default_workers() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def positive_int(text: str) -> int:
+    """``argparse`` type: an int ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def add_workers_option(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--workers N``: local worker processes for ``what``; default one per core."""
+    parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=default_workers(),
+        help=f"worker processes for {what} (default: %(default)s, the cores available here)",
+    )
+
+
+def add_progress_option(parser: argparse.ArgumentParser) -> None:
+    """``--no-progress``: hide the progress bars (``args.no_progress``)."""
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def add_seed_option(parser: argparse.ArgumentParser, help: str = "random seed") -> None:
+    """``--seed S`` (int, default 0)."""
+    parser.add_argument("--seed", type=int, default=0, help=help)
+
+
+def add_out_option(parser: argparse.ArgumentParser, default: Path | None, help: str) -> None:
+    """``--out DIR``; with ``default=None`` the help text says what the default is."""
+    parser.add_argument("--out", type=Path, default=default, help=help)
+
+
+# ------------------------------------------------------------------ dispatch
+def _version() -> str:
+    from safefilter import __version__
+
+    return __version__
 
 
 def _usage() -> str:
-    lines = ["usage: safefilter COMMAND [options]", "", "commands:"]
+    lines = ["usage: safefilter [--version] COMMAND [options]", "", "commands:"]
     lines += [f"  {name:<10} {doc}" for name, (_, doc) in COMMANDS.items()]
     lines += ["", "Run 'safefilter COMMAND --help' for a command's options."]
     return "\n".join(lines)
@@ -40,12 +130,15 @@ def main(argv: list[str] | None = None) -> int:
     if not args or args[0] in ("-h", "--help"):
         print(_usage())
         return 0
+    if args[0] in ("-V", "--version"):
+        print(f"safefilter {_version()}")
+        return 0
     name, rest = args[0], args[1:]
     if name not in COMMANDS:
         print(f"safefilter: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    if name in ("datagen", "train", "simulate"):
+    module: Any = importlib.import_module(COMMANDS[name][0])
+    if name in STEP_COMMANDS:
         return int(module.main([name, *rest]))
     return int(module.main(rest))
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 from .closed_form import closed_form, closed_form_slack
 from .exceptions import (
     InfeasibleError,
+    MissingDependencyError,
     ProblemError,
     SafeFilterError,
     SolverError,
@@ -33,6 +34,7 @@ __all__ = [
     "ICBFProblem",
     "ICBFSolution",
     "InfeasibleError",
+    "MissingDependencyError",
     "ProblemError",
     "QPMatrices",
     "SafeFilterError",

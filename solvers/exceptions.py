@@ -12,6 +12,7 @@ __all__ = [
     "SolverNotFoundError",
     "SolverError",
     "InfeasibleError",
+    "MissingDependencyError",
 ]
 
 
@@ -33,3 +34,8 @@ class SolverError(SafeFilterError, RuntimeError):
 
 class InfeasibleError(SafeFilterError):
     """The hard constraints admit no solution (raised only where a caller asks for it)."""
+
+
+class MissingDependencyError(SafeFilterError, ImportError):
+    """An optional package a feature needs is not installed; the message names the pip
+    extra that installs it."""

@@ -21,6 +21,7 @@ __all__ = [
     "get_backend",
     "solve",
     "DEFAULT_SOLVER",
+    "KNOWN_SOLVERS",
 ]
 
 DEFAULT_SOLVER = "daqp_direct"
@@ -30,7 +31,6 @@ Where daqp is not installed, ``default_solver()`` falls back to ``osqp_direct``.
 
 _DEFAULT_ORDER = (DEFAULT_SOLVER, "osqp_direct", "quadprog", "clarabel")
 
-# Every name a back-end may have, with the extra that installs it.
 KNOWN_SOLVERS: dict[str, str] = {
     "closed_form": "(built in)",
     "osqp_direct": "qp",
@@ -44,16 +44,9 @@ KNOWN_SOLVERS: dict[str, str] = {
     "clarabel": "qp",
     "highs": "qp",
     "scs": "qp",
-    "ecos": "qp",
-    "cvxopt": "qp",
-    "qpalm": "qp",
-    "qpoases": "qp",
-    "qpswift": "qp",
-    "hpipm": "qp",
-    "kvxopt": "qp",
-    "gurobi": "(commercial: pip install gurobipy)",
-    "mosek": "(commercial: pip install mosek)",
 }
+"""Every back-end this package has an adapter for (``solvers/backends/NAME_.py``), with
+the extra that installs its solver package."""
 
 
 class Backend(Protocol):
@@ -103,7 +96,8 @@ def get_backend(name: str) -> Backend:
         extra = KNOWN_SOLVERS.get(name)
         if extra is None:
             raise SolverNotFoundError(
-                f"unknown solver {name!r}; available here: {sorted(_BACKENDS)}"
+                f"unknown solver {name!r}; known solvers: {sorted(KNOWN_SOLVERS)} "
+                f"(installed here: {sorted(_BACKENDS)})"
             ) from None
         hint = f"pip install 'safefilter[{extra}]'" if extra == "qp" else extra
         raise SolverNotFoundError(f"solver {name!r} is not installed: {hint}") from None

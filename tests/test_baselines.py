@@ -21,7 +21,8 @@ from safefilter.navigation.baselines import (
     signed_area,
 )
 from safefilter.systems.obstacles import Obstacles
-from solvers.exceptions import SolverNotFoundError
+from safefilter.systems.quadrotor_pendulum import QuadrotorPendulum
+from solvers.exceptions import MissingDependencyError, ProblemError, SolverNotFoundError
 
 ORCA_2D = ("pyrvo", "extremitypathfinder")
 ORCA_3D = ("rvo23d", "pathfinding3d")
@@ -31,14 +32,6 @@ CADRL_MODULES = ("gym", "gym_collision_avoidance")
 def _need(*modules: str) -> None:
     for m in modules:
         pytest.importorskip(m, reason=f"{m} not installed (pip install 'safefilter[baselines]')")
-
-
-def _quadrotor_pendulum() -> type:
-    try:
-        from safefilter.systems.quadrotor_pendulum import QuadrotorPendulum
-    except ImportError as exc:  # another engineer's module: skip until it exists
-        pytest.skip(f"safefilter.systems.quadrotor_pendulum is not importable yet: {exc}")
-    return QuadrotorPendulum
 
 
 # ------------------------------------------------------------------ geometry
@@ -95,7 +88,7 @@ def test_vehicle_tracking_law_stays_in_u_and_turns_the_right_way() -> None:
 
 
 def test_quadrotor_tracking_law_stays_in_u_and_accelerates_towards_the_command() -> None:
-    qp = _quadrotor_pendulum()()
+    qp = QuadrotorPendulum()
     law = QuadrotorVelocityTracker(qp)
     rng = np.random.default_rng(2)
     box = qp.state_box()
@@ -153,7 +146,7 @@ def test_cadrl_vehicle_easy_layout() -> None:
 @pytest.mark.parametrize("name", ["orca_mapf", "cadrl"])
 def test_baselines_quadrotor_pendulum_easy_layout(name: str) -> None:
     _need(*(ORCA_3D if name == "orca_mapf" else CADRL_MODULES))
-    qp = _quadrotor_pendulum()(obstacles=Obstacles([[0.5, 0.05, 0.3]], [0.1]))
+    qp = QuadrotorPendulum(obstacles=Obstacles([[0.5, 0.05, 0.3]], [0.1]))
     ctrl = make_baseline(name, qp)
     if name == "cadrl":
         assert "planar + altitude loop" in ctrl.name
@@ -175,7 +168,7 @@ def test_orca_mapf_replans_for_a_new_episode() -> None:
 # ------------------------------------------------------- missing packages
 def test_missing_orca_package_raises_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "pyrvo", None)  # makes `import pyrvo` fail
-    with pytest.raises(SolverNotFoundError, match=r"pip install 'safefilter\[baselines\]'"):
+    with pytest.raises(MissingDependencyError, match=r"pip install 'safefilter\[baselines\]'"):
         ORCAMAPF(sf.Vehicle())
 
 
@@ -188,7 +181,7 @@ def test_missing_cadrl_package_raises_a_clear_error(monkeypatch: pytest.MonkeyPa
             monkeypatch.setitem(sys.modules, name, None)
     monkeypatch.setitem(sys.modules, "gym_collision_avoidance", None)
     try:
-        with pytest.raises(SolverNotFoundError, match="CADRL.*safefilter\\[baselines\\]"):
+        with pytest.raises(MissingDependencyError, match="CADRL.*safefilter\\[baselines\\]"):
             CADRL(sf.Vehicle())
     finally:
         cadrl.load_sa_cadrl.cache_clear()
@@ -197,7 +190,7 @@ def test_missing_cadrl_package_raises_a_clear_error(monkeypatch: pytest.MonkeyPa
 def test_available_baselines_and_unknown_name() -> None:
     names = available_baselines()
     assert set(names) <= {"orca_mapf", "cadrl"}
-    with pytest.raises(SolverNotFoundError, match="unknown baseline"):
+    with pytest.raises(ProblemError, match="unknown baseline"):
         make_baseline("rrt", sf.Vehicle())
 
 
@@ -210,3 +203,12 @@ def test_import_is_cheap() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_make_baseline_with_a_missing_package_raises_the_missing_dependency_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setitem(sys.modules, "pyrvo", None)  # makes `import pyrvo` fail
+    with pytest.raises(MissingDependencyError, match=r"pip install 'safefilter\[baselines\]'") as e:
+        make_baseline("orca_mapf", sf.Vehicle())
+    assert isinstance(e.value, ImportError) and not isinstance(e.value, SolverNotFoundError)

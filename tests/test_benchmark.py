@@ -115,3 +115,18 @@ def test_run_fingerprint_follows_the_trained_networks(tmp_path) -> None:
     first = bench_cmd.run_fingerprint(tmp_path)
     (tmp_path / "models" / "barrier.pt").write_bytes(b"two")
     assert first is not None and bench_cmd.run_fingerprint(tmp_path) != first
+
+
+def test_make_system_takes_a_count_or_a_layout() -> None:
+    from safefilter.systems.obstacles import Obstacles
+    from safefilter.systems.registry import make_system
+    from solvers.exceptions import ProblemError
+
+    layout = Obstacles([[0.3, 0.4], [0.7, 0.6]], [0.1, 0.05])
+    vehicle = make_system("vehicle", obstacles=layout, seed=5)
+    assert vehicle.obstacles is layout and vehicle.name == "vehicle"
+    seeded = make_system("quadrotor", obstacles=2, seed=1)
+    again = make_system("quadrotor", obstacles=seeded.obstacles)
+    np.testing.assert_array_equal(again.obstacles.centers, seeded.obstacles.centers)
+    with pytest.raises(ProblemError, match="3-D"):
+        make_system("quadrotor", obstacles=layout)

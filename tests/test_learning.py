@@ -1,4 +1,4 @@
-"""Tests of the learning pipeline (issue 5, item 8): tiny problems, fixed seeds."""
+"""Tests of the learning pipeline: tiny problems, fixed seeds."""
 
 from __future__ import annotations
 
@@ -374,8 +374,8 @@ def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
     monkeypatch.setattr(commands, "PRESETS", {**commands.PRESETS, "tiny": TINY})
     monkeypatch.setattr("learning.presets.PRESETS", {**commands.PRESETS, "tiny": TINY})
     out = tmp_path / "run"
-    common = ["vehicle", "--preset", "tiny", "--out", str(out), "--no-progress", "--workers", "1"]
-    assert commands.main(["datagen", *common]) == 0
+    common = ["vehicle", "--preset", "tiny", "--out", str(out), "--no-progress"]
+    assert commands.main(["datagen", *common, "--workers", "1"]) == 0
     assert commands.main(["train", *common]) == 0
     assert commands.main(["simulate", *common]) == 0
     assert commands.main(["simulate", "quadrotor", "--out", str(out)]) == 2
@@ -459,7 +459,8 @@ def test_changing_one_data_set_leaves_the_others_on_disk(tmp_path):
     assert changed == {"D_F"}
     meta = json.loads(paths["D_F"].with_suffix(".json").read_text())
     assert meta["exploration"] == {"feedback": True, "noise_bound": 1.0}
-    from learning.data import exploration_spec, make_system
+    from learning.data import exploration_spec
+    from safefilter.systems.registry import make_system
 
     quad = make_system("quadrotor")
     assert exploration_spec(quad, TINY.data) == {"feedback": True, "noise_bound": 0.25}

@@ -1,5 +1,5 @@
-"""The whole learning pipeline on the ``small`` preset for both quadrotors (issue 5:
-it must run in CI). Quality is reported, not asserted: these checks are that every
+"""The whole learning pipeline on the ``small`` preset for both quadrotors (it runs in
+CI). Quality is reported, not asserted: these checks are that every
 stage produces its outputs and that the analytic oracle stays safe and finite."""
 
 from __future__ import annotations
@@ -47,8 +47,9 @@ def test_stabilised_exploration_keeps_random_input_data_in_the_box(system: str) 
     the feedback), and with feedback the recorded inputs are more than the noise."""
     import dataclasses
 
-    from learning.data import make_system, random_input_trajectories
+    from learning.data import random_input_trajectories
     from learning.presets import get_preset
+    from safefilter.systems.registry import make_system
 
     sysm = make_system(system)
     settings = get_preset("paper").data

@@ -319,7 +319,7 @@ def test_harvest_classes_and_counts():
         iset = harvest(
             vehicle_starts=1, double_integrator_starts=1, quadrotor_starts=1, horizon=0.5
         )
-    # the quadrotor-pendulum is harvested when its module exists, else skipped with a note
+    # the quadrotor-pendulum is harvested when it can be built, else skipped with a note
     if "quadrotor_pendulum" in iset.meta["steps"]:
         assert iset.meta["steps"]["quadrotor_pendulum"] > 0 and not iset.meta["notes"]
     else:
@@ -363,3 +363,45 @@ def test_command_runs_and_rejects_unknown_solver(tmp_path, capsys):
     assert "daqp[dense]" in out and "report:" in out
     assert main(["--solvers", "no_such_solver", *args]) == 2
     assert "no_such_solver" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- the registry's names
+def test_every_known_solver_has_an_adapter_module():
+    import importlib.util
+
+    from solvers.registry import KNOWN_SOLVERS
+
+    missing = [
+        name
+        for name in KNOWN_SOLVERS
+        if importlib.util.find_spec(f"solvers.backends.{name}_") is None
+    ]
+    assert not missing, missing
+    assert set(available_solvers()) <= set(KNOWN_SOLVERS)
+
+
+def test_unknown_solver_error_lists_the_known_ones():
+    from solvers import get_backend
+    from solvers.exceptions import SolverNotFoundError
+    from solvers.registry import KNOWN_SOLVERS
+
+    with pytest.raises(SolverNotFoundError, match="unknown solver 'ecos'") as info:
+        get_backend("ecos")
+    assert all(name in str(info.value) for name in KNOWN_SOLVERS)
+
+
+def test_harvest_soft_min_row_is_icbf_soft_min():
+    from safefilter.experiments.harvest import GAMMA, soft_min_row
+    from safefilter.icbf import soft_min
+    from safefilter.protocols import BarrierRows
+
+    rng = np.random.default_rng(7)
+    p, q, h = rng.standard_normal((4, 2)), rng.standard_normal(4), rng.uniform(-0.5, 1.0, 4)
+    row = soft_min(BarrierRows(h=h, dh_dx=np.eye(4), dh_du=p), 15.0)
+    w = row.dh_dx[0]  # the soft-min weights
+    p_sm, q_sm = soft_min_row(p, q, h)
+    np.testing.assert_array_equal(p_sm, row.dh_du[0])
+    assert q_sm == pytest.approx(float(w @ (q + GAMMA * h) - GAMMA * row.h[0]), rel=1e-14)
+    one = soft_min_row(p[:1], q[:1], h[:1])
+    np.testing.assert_array_equal(one[0], p[0])
+    assert one[1] == float(q[0])

@@ -286,12 +286,13 @@ def test_bad_problems_raise_clear_errors(kwargs, match) -> None:
         ICBFProblem(**kwargs)
 
 
-def test_unknown_or_missing_solver_names_the_fix() -> None:
+def test_unknown_or_missing_solver_names_the_fix(monkeypatch) -> None:
     with pytest.raises(SolverNotFoundError, match="unknown solver"):
         solve(ICBFProblem([[1.0]], [1.0]), "not-a-solver")
-    if "qpoases" not in solvers.available_solvers():
-        with pytest.raises(SolverNotFoundError, match=r"pip install 'safefilter\[qp\]'"):
-            solve(ICBFProblem([[1.0]], [1.0]), "qpoases")
+    solvers.available_solvers()  # registers every installed back-end
+    monkeypatch.delitem(solvers.registry._BACKENDS, "piqp", raising=False)
+    with pytest.raises(SolverNotFoundError, match=r"pip install 'safefilter\[qp\]'"):
+        solve(ICBFProblem([[1.0]], [1.0]), "piqp")
     with pytest.raises(ProblemError, match="closed_form"):
         solve(ICBFProblem([[1.0], [2.0]], [1.0, 1.0]), "closed_form")
 

@@ -36,6 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cli import (
+    add_out_option,
+    add_progress_option,
+    add_seed_option,
+    add_workers_option,
+    command_parser,
+)
 from ..experiments.harness import run_method, write_report
 from ..experiments.methods import (
     ALL_METHODS,
@@ -50,16 +57,12 @@ from ..experiments.methods import (
 )
 from ..systems.registry import make_system
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark; see ``safefilter benchmark --help``."""
-    ap = argparse.ArgumentParser(
-        prog="safefilter benchmark",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+def build_parser() -> argparse.ArgumentParser:
+    """The command's argument parser."""
+    ap = command_parser("benchmark", __doc__)
     ap.add_argument("system", choices=["vehicle", "quadrotor", "quadrotor_pendulum"])
     ap.add_argument(
         "--preset",
@@ -67,20 +70,28 @@ def main(argv: list[str] | None = None) -> int:
         choices=["small", "paper", "paper-input"],
         help="which trained run to use for the learned rows (runs/SYSTEM-PRESET)",
     )
-    ap.add_argument("--run", default=None, help="trained run folder (default runs/SYSTEM-PRESET)")
-    ap.add_argument("--methods", nargs="+", default=list(ALL_METHODS))
-    ap.add_argument("--starts", type=int, default=100)
+    ap.add_argument("--run", default=None, help="trained run folder (default: runs/SYSTEM-PRESET)")
+    ap.add_argument(
+        "--methods", nargs="+", default=list(ALL_METHODS), help="methods to run (when available)"
+    )
+    ap.add_argument("--starts", type=int, default=100, help="seeded initial states")
     ap.add_argument(
         "--obstacles",
         type=int,
         default=None,
         help="M random obstacles (default: the system's default layout)",
     )
-    ap.add_argument("--seed", type=int, default=0)
+    add_seed_option(ap, "seed of the starts and of a random layout")
     ap.add_argument("--horizon", type=float, default=10.0, help="T (s)")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=None)
-    args = ap.parse_args(argv)
+    add_workers_option(ap, "the closed loops")
+    add_out_option(ap, None, "output folder (default: out/benchmark/SYSTEM-PRESET-seedSEED)")
+    add_progress_option(ap)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; see ``safefilter benchmark --help``."""
+    args = build_parser().parse_args(argv)
     run_dir = args.run or f"runs/{args.system}-{args.preset}"
     out = args.out or Path("out/benchmark") / f"{args.system}-{args.preset}-seed{args.seed}"
     dt = 0.1
@@ -122,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             horizon=args.horizon,
             dt=dt,
             workers=args.workers,
+            progress=not args.no_progress,
             config=config,
         )
         print(f"{method}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)

@@ -8,22 +8,29 @@ the output folder it names.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from solvers import DEFAULT_SOLVER
+from solvers.atomic_io import atomic_write_json
+
+from ..cli import (
+    add_out_option,
+    add_progress_option,
+    add_seed_option,
+    add_workers_option,
+    command_parser,
+)
 from ..experiments.figures import plot_trajectories
 from ..filter import ICBFFilter
 from ..integral_law import TrackingLaw
 from ..simulation import simulate, trajectory_metrics
 from ..systems import Vehicle, VehicleGoToGoal
 
-__all__ = ["main", "run_analytic_demo", "format_table"]
+__all__ = ["main", "build_parser", "run_analytic_demo", "format_table"]
 
 
 def run_analytic_demo(
@@ -66,26 +73,30 @@ def summarize(name: str, metrics: list) -> dict[str, Any]:
     }
 
 
-def _write_json(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2, default=str)
-    os.replace(tmp, path)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the demo; see ``safefilter demo --help``."""
-    ap = argparse.ArgumentParser(prog="safefilter demo", description=__doc__)
-    ap.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
+def build_parser() -> argparse.ArgumentParser:
+    """The command's argument parser."""
+    ap = command_parser("demo", __doc__)
+    add_out_option(ap, Path("out/demo"), "output folder")
     ap.add_argument("--starts", type=int, default=20, help="seeded initial states")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--solver", default=None, help="QP back-end (default: osqp_direct)")
+    add_seed_option(ap)
+    ap.add_argument(
+        "--solver",
+        default=None,
+        help=f"QP back-end (default: solvers.default_solver(), {DEFAULT_SOLVER} where installed)",
+    )
     ap.add_argument(
         "--analytic-only",
         action="store_true",
         help="skip the learned pipeline even when torch and casadi are installed",
     )
-    args = ap.parse_args(argv)
+    add_workers_option(ap, "the learned pipeline's data generation")
+    add_progress_option(ap)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the demo; see ``safefilter demo --help``."""
+    args = build_parser().parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     rows = []
@@ -119,8 +130,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print("\nLearned pipeline (small preset): data, training, closed loop, figures")
             record["learned"] = run_pipeline(
-                system="vehicle", preset="small", out=args.out / "vehicle-small", seed=args.seed
+                system="vehicle",
+                preset="small",
+                out=args.out / "vehicle-small",
+                seed=args.seed,
+                workers=args.workers,
+                progress=not args.no_progress,
             )
-    _write_json(args.out / "metrics.json", record)
+    atomic_write_json(args.out / "metrics.json", record, sort_keys=False, default=str)
     print(f"\nwrote {png} and {args.out / 'metrics.json'} ({time.perf_counter() - t0:.1f} s)")
     return 0

@@ -1,4 +1,4 @@
-"""``safefilter solvers``: the QP solver comparison study (issue 4).
+"""``safefilter solvers``: the QP solver comparison study.
 
     safefilter solvers [--set {harvested,hard,all}] [--solvers NAME ...]
                        [--repeats R] [--out DIR] [--instances N]
@@ -30,6 +30,7 @@ from solvers.study import (
 )
 from solvers.study.report import summarize
 
+from ..cli import add_out_option, add_progress_option, add_seed_option, command_parser
 from ..experiments.harvest import harvest
 
 __all__ = ["main", "build_parser"]
@@ -39,9 +40,8 @@ SETS = ("harvested", "hard", "all")
 
 def build_parser() -> argparse.ArgumentParser:
     """The command's argument parser."""
-    parser = argparse.ArgumentParser(
-        prog="safefilter solvers",
-        description="Run every installed QP back-end on harvested and hard filter QPs.",
+    parser = command_parser(
+        "solvers", "Run every installed QP back-end on harvested and hard filter QPs."
     )
     parser.add_argument("--set", choices=SETS, default="harvested", help="instance set to run")
     parser.add_argument(
@@ -51,11 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="configurations or back-ends to run (default: every installed one)",
     )
     parser.add_argument("--repeats", type=int, default=3, help="passes per configuration")
-    parser.add_argument("--out", type=Path, default=Path("out/study"), help="output folder")
+    add_out_option(parser, Path("out/study"), "output folder")
     parser.add_argument(
         "--instances", type=int, default=None, help="use only the first N instances of each set"
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the harvest and hard set")
+    add_seed_option(parser, "seed of the harvest and hard set")
     parser.add_argument("--hard-per-class", type=int, default=100, help="hard instances per class")
     parser.add_argument(
         "--vehicle-starts", type=int, default=16, help="vehicle closed loops to harvest"
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="quadrotor-pendulum closed loops to harvest (skipped if the system is absent)",
     )
     parser.add_argument("--no-resume", action="store_true", help="ignore stored results")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_progress_option(parser)
     return parser
 
 

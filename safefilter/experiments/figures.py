@@ -2,26 +2,15 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_trajectories", "save_figure"]
+from solvers.atomic_io import save_figure
 
-
-def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> Path:
-    """Write a matplotlib figure atomically (temp file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    os.close(fd)
-    fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-    os.replace(tmp, path)
-    return path
+__all__ = ["plot_trajectories"]
 
 
 def plot_trajectories(

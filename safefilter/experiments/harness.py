@@ -12,8 +12,6 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -24,6 +22,7 @@ import numpy as np
 
 from safefilter.simulation import simulate, trajectory_metrics
 from safefilter.systems.base import position_index
+from solvers.atomic_io import atomic_write_text, save_figure
 
 from .outcomes import OUTCOMES, classify_outcome, count_outcomes
 
@@ -50,14 +49,6 @@ PAPER_TABLES: dict[str, dict[str, tuple[float, float]]] = {
     },
 }
 """The paper's Tables 1–2: (computation time per trajectory s, cost) per method."""
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def _record(
@@ -120,23 +111,18 @@ def run_method(
         i for i in range(len(starts)) if not _reusable(folder / f"start_{i:04d}.json", starts[i])
     ]
     jobs = [(builder, method, i, starts[i], horizon, dt, goal_tolerance) for i in todo]
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-
-        def tqdm(x, **_):  # type: ignore[no-redef]
-            return x
+    from tqdm.auto import tqdm
 
     bar = tqdm(total=len(jobs), desc=method, disable=not progress or not jobs, leave=False)
     if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
             for index, rec in pool.map(_worker, jobs, chunksize=max(1, len(jobs) // (4 * workers))):
-                _atomic_write(folder / f"start_{index:04d}.json", json.dumps(rec))
+                atomic_write_text(folder / f"start_{index:04d}.json", json.dumps(rec))
                 bar.update()
     else:
         for job in jobs:
             index, rec = _worker(job)
-            _atomic_write(folder / f"start_{index:04d}.json", json.dumps(rec))
+            atomic_write_text(folder / f"start_{index:04d}.json", json.dumps(rec))
             bar.update()
     bar.close()
     return load_records(out_dir, method, len(starts))
@@ -168,7 +154,7 @@ def _drop_stale(folder: Path, config: dict[str, Any]) -> None:
         for rec in records:
             rec.unlink()
     if old != text:
-        _atomic_write(path, text)
+        atomic_write_text(path, text)
 
 
 def load_records(out_dir: Path, method: str, count: int) -> list[dict[str, Any]]:
@@ -311,8 +297,6 @@ def write_figures(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .figures import save_figure
-
     paths = []
     fig, ax = plt.subplots(figsize=(6.5, 6))
     for c, r in zip(system.obstacles.centers, system.obstacles.radii):
@@ -372,7 +356,7 @@ def write_failure_figure(
 ) -> Path | None:
     """failures.png: per method with failures (up to ``max_methods``), every failed
     trajectory in the X–Y projection, coloured by its outcome class; None if no method
-    failed. The picture of each failure's cause that the benchmark issue asks for."""
+    failed: where and how each failure ended."""
     failed = {
         m: [r for r in recs if r.get("outcome", "success") not in ("success", "unclassified")]
         for m, recs in records.items()
@@ -385,8 +369,6 @@ def write_failure_figure(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
-
-    from .figures import save_figure
 
     methods = list(failed)[:max_methods]
     cols = min(3, len(methods))
@@ -452,7 +434,7 @@ def write_report(
     md += [f"- {n}" for n in notes]
     figs = write_figures(system, records, rows, out_dir)
     md += ["", *[f"![{p.stem}]({p.name})" for p in figs]]
-    _atomic_write(out_dir / "report.md", "\n".join(md) + "\n")
-    _atomic_write(out_dir / "summary.csv", to_csv(rows))
-    _atomic_write(out_dir / "summary.json", json.dumps(rows, indent=2))
+    atomic_write_text(out_dir / "report.md", "\n".join(md) + "\n")
+    atomic_write_text(out_dir / "summary.csv", to_csv(rows))
+    atomic_write_text(out_dir / "summary.json", json.dumps(rows, indent=2))
     return {"rows": rows, "markdown": "\n".join(md)}

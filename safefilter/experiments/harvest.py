@@ -7,8 +7,9 @@ back-end, γ(h) = 5h) are run on
   input-ball row) and the nominal ``VehicleGoToGoal`` through a ``TrackingLaw``;
 - the double integrator with its analytic barrier and a PD nominal
   ``π(x) = −k_p (p − g) − k_d ṗ``;
-- the quadrotor-pendulum from ``safefilter.systems.registry.make_system``,
-  when that module exists (skipped with a warning and a note otherwise).
+- the quadrotor-pendulum from ``safefilter.systems.registry.make_system`` with its
+  analytic barrier and ``nominal()`` (skipped with a ``HarvestWarning`` and a note if
+  it cannot be built).
 
 At every step, from the step's ``FilterResult`` (p (k, m), q (k,), φ (m,),
 h (k,)) and the input u (m,) it was computed at, four instances are built
@@ -41,8 +42,11 @@ from typing import Any
 import numpy as np
 
 from safefilter.filter import FilterResult, ICBFFilter
+from safefilter.icbf import soft_min
 from safefilter.integral_law import TrackingLaw
+from safefilter.protocols import BarrierRows
 from safefilter.simulation import simulate
+from safefilter.systems.registry import make_system
 from solvers import ICBFProblem
 from solvers.exceptions import ProblemError
 from solvers.study.instances import InstanceSet
@@ -64,7 +68,7 @@ DOUBLE_INTEGRATOR_RATE = (10.0, 20.0)
 
 
 class HarvestWarning(UserWarning):
-    """A system could not be harvested (for instance, its module does not exist yet)."""
+    """A system could not be built for harvesting; the set is made without it."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,37 +91,22 @@ class PDPolicy:
         return np.hstack([-self.kp * eye, -self.kd * eye])
 
 
-@dataclass(frozen=True, eq=False)
-class _ZeroPolicy:
-    """π(x) = 0 (hover, for deviation inputs): a nominal that needs no system knowledge."""
-
-    n: int
-    m: int
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        return np.zeros(self.m)
-
-    def jacobian(self, x: np.ndarray) -> np.ndarray:
-        return np.zeros((self.m, self.n))
-
-
 def soft_min_row(
     p: np.ndarray, q: np.ndarray, h: np.ndarray, gamma0: float = GAMMA, beta: float = BETA
 ) -> tuple[np.ndarray, float]:
     """The soft-min barrier's single row (p (m,), q) from k rows p (k, m), q (k,), h (k,).
 
-    ``h_sm = −(1/β) log Σ exp(−β h_i)``, ``w = softmax(−β h)``; then
-    ``p_sm = Σ w_i p_i`` and, for γ(h) = γ₀h, ``q_sm = Σ w_i (q_i + γ₀ h_i) − γ₀ h_sm``
-    (``q_i + γ₀h_i = −(∂h_i/∂x·F + ∂h_i/∂u·φ)`` is linear in the gradient).
+    ``h_sm = −(1/β) log Σ exp(−β h_i)``, ``w = softmax(−β h)`` (``safefilter.icbf.soft_min``,
+    the filter's own); then ``p_sm = Σ w_i p_i`` and, for γ(h) = γ₀h,
+    ``q_sm = Σ w_i (q_i + γ₀ h_i) − γ₀ h_sm`` (``q_i + γ₀h_i = −(∂h_i/∂x·F + ∂h_i/∂u·φ)``
+    is linear in the gradient, so it is carried through ``soft_min`` as a one-column
+    ``dh_dx``).
     """
     if h.shape[0] == 1:
         return p[0].copy(), float(q[0])
-    a = -beta * h
-    amax = float(a.max())
-    e = np.exp(a - amax)
-    w = e / e.sum()
-    h_sm = -(amax + math.log(float(e.sum()))) / beta
-    return w @ p, float(w @ (q + gamma0 * h) - gamma0 * h_sm)
+    drift = (q + gamma0 * h)[:, None]
+    row = soft_min(BarrierRows(h=h, dh_dx=drift, dh_du=p), beta)
+    return row.dh_du[0], float(row.dh_dx[0, 0] - gamma0 * row.h[0])
 
 
 def variants(
@@ -184,28 +173,12 @@ class _Run:
 
 def _quadrotor_run(count: int, rng: np.random.Generator, notes: list[str]) -> _Run | None:
     try:
-        from safefilter.systems.registry import make_system  # type: ignore[import-not-found]
-    except ImportError as exc:
-        msg = f"quadrotor_pendulum skipped: safefilter.systems.registry is not available ({exc})"
-        warnings.warn(msg, HarvestWarning, stacklevel=3)
-        notes.append(msg)
-        return None
-    try:
         system = make_system("quadrotor_pendulum")
-        barrier = system.analytic_barrier()
-        policy = None
-        for attr in ("nominal_policy", "nominal"):
-            maker = getattr(system, attr, None)
-            if callable(maker):
-                policy = maker()
-                break
-        if policy is None:
-            policy = _ZeroPolicy(system.state_dim, system.input_dim)
-            notes.append("quadrotor_pendulum: no nominal policy found, used π(x) = 0")
+        barrier, policy = system.analytic_barrier(), system.nominal()
         starts = system.sample_initial_states(count, rng)
-        radius = float(getattr(system.input_set, "radius", 1.0))
+        radius = float(system.input_set.radius)
         return _Run("quadrotor_pendulum", system, barrier, policy, starts, (5.0, 10.0), radius)
-    except Exception as exc:  # another engineer's module, in flux: skip it, say so
+    except Exception as exc:  # the other systems' instances are still worth having
         msg = f"quadrotor_pendulum skipped: {type(exc).__name__}: {exc}"
         warnings.warn(msg, HarvestWarning, stacklevel=3)
         notes.append(msg)

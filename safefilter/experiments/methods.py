@@ -9,6 +9,7 @@ oracle and baseline rows need no torch).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 from pathlib import Path
@@ -16,7 +17,12 @@ from typing import Any
 
 from safefilter.filter import ICBFFilter
 from safefilter.integral_law import TrackingLaw
-from safefilter.navigation.supervisor import ROLLOUT_SCALES, DeadlockSupervisor, GoalSwitchingPolicy
+from safefilter.navigation.supervisor import (
+    DeadlockSupervisor,
+    EscapeRule,
+    GoalSwitchingPolicy,
+    StallDetector,
+)
 from safefilter.oracle import oracle_filter
 from safefilter.systems.registry import make_system
 
@@ -80,7 +86,7 @@ PAPER_NAMES = {
     "learned-struct-cf": "Ours",
 }
 ORACLE_SETTINGS = {"vehicle": dict(alpha=5.0, gamma=5.0)}
-"""DESIGN §4's prototype: α = 5 and γ₀ = 5 (γ₀ ≥ α, else the state creeps inside)."""
+"""docs/design.md §4: α = 5 and γ₀ = 5 (γ₀ ≥ α, else the state creeps inside)."""
 
 
 @functools.lru_cache(maxsize=4)
@@ -93,13 +99,34 @@ def _load(run_dir: str) -> Any:
     return load_run(run_dir)
 
 
-SUPERVISOR_SETTINGS: dict[str, Any] = {"side": "rollout", "rollout_scales": list(ROLLOUT_SCALES)}
-"""The ``+sup`` rows' ``DeadlockSupervisor`` options (its defaults otherwise); part of
+SUPERVISOR_STALL = StallDetector()
+"""The ``+sup`` rows' stall detector."""
+
+SUPERVISOR_ESCAPE = EscapeRule(side="rollout")
+"""The ``+sup`` rows' escape rule: the rollout search over the default candidates."""
+
+SUPERVISOR_GOAL_TOLERANCE = 0.05
+"""The ``+sup`` rows' supervisor goal tolerance (m)."""
+
+SUPERVISOR_SETTINGS: dict[str, Any] = {
+    "goal_tolerance": SUPERVISOR_GOAL_TOLERANCE,
+    "stall": dataclasses.asdict(SUPERVISOR_STALL),
+    "escape": dataclasses.asdict(SUPERVISOR_ESCAPE),
+}
+"""The ``+sup`` rows' ``DeadlockSupervisor`` options, every field (JSON-able); part of
 the rows' record config, so records made under another supervisor are not reused."""
 
 
 def _supervise(system: Any, filt: ICBFFilter, policy: GoalSwitchingPolicy, dt: float) -> Any:
-    return DeadlockSupervisor(system, filt, policy, dt=dt, **SUPERVISOR_SETTINGS)
+    return DeadlockSupervisor(
+        system,
+        filt,
+        policy,
+        dt=dt,
+        stall=SUPERVISOR_STALL,
+        escape=SUPERVISOR_ESCAPE,
+        goal_tolerance=SUPERVISOR_GOAL_TOLERANCE,
+    )
 
 
 def _oracle_controller(

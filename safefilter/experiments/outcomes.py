@@ -1,8 +1,7 @@
 """Why a closed-loop trajectory failed: one outcome class per trajectory.
 
-The benchmark issue asks for the cause of each failure class (deadlock,
-time-out, collision, model error). From the positions alone (so a saved
-benchmark record can be classified again)::
+The cause of each failure (deadlock, time-out, collision, model error), from
+the positions alone (so a saved benchmark record can be classified again)::
 
     collision   some position inside an obstacle (even if the goal was reached later)
     success     reached the goal within the tolerance before T, no collision

@@ -53,7 +53,7 @@ class Obstacles:
 
 
 PAPER_VEHICLE_OBSTACLES = Obstacles(centers=[[0.25, 0.55], [0.55, 0.25]], radii=[0.1, 0.1])
-"""The two-obstacle vehicle layout of docs/design.md §4's prototype."""
+"""The two-obstacle vehicle layout of docs/design.md §4."""
 
 
 def random_layout(

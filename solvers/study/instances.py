@@ -3,9 +3,8 @@
 The ``.npz`` holds every problem's fields as flat, concatenated arrays (the
 problems have different row counts k and input dimensions m), plus per-instance
 offsets; the JSON file beside it holds the set's metadata (how it was made,
-seeds, notes). Both are written atomically: to a temporary file in the same
-folder, then ``os.replace``, so an interrupted write never leaves a truncated
-set behind.
+seeds, notes). Both are written atomically (``solvers.atomic_io``), so an
+interrupted write never leaves a truncated set behind.
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -22,10 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from ..atomic_io import atomic_savez, atomic_write_text
 from ..exceptions import ProblemError
 from ..problem import ICBFProblem
 
-__all__ = ["InstanceSet", "save_instances", "load_instances", "atomic_write_bytes"]
+__all__ = ["InstanceSet", "save_instances", "load_instances"]
 
 _FORMAT = "safefilter-icbf-instances/1"
 _SLACK_MODES = ("exact", "penalty")
@@ -156,31 +155,6 @@ def _to_arrays(iset: InstanceSet) -> dict[str, np.ndarray]:
     }
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a study's outputs are for reading
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """``np.savez_compressed`` to ``path``, atomically (temporary file + ``os.replace``)."""
-    import io
-
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
-    atomic_write_bytes(Path(path), buf.getvalue())
-
-
 def save_instances(iset: InstanceSet, path: str | os.PathLike[str]) -> Path:
     """Save ``iset`` to ``path`` (``.npz``) and its metadata to the ``.json`` beside it.
 
@@ -190,7 +164,7 @@ def save_instances(iset: InstanceSet, path: str | os.PathLike[str]) -> Path:
     if path.suffix != ".npz":
         path = path.with_suffix(".npz")
     arrays = _to_arrays(iset)
-    atomic_savez(path, arrays)
+    atomic_savez(path, **arrays)
     meta = {
         "format": _FORMAT,
         "name": iset.name,
@@ -199,7 +173,7 @@ def save_instances(iset: InstanceSet, path: str | os.PathLike[str]) -> Path:
         "fingerprint": iset.fingerprint(),
         "meta": iset.meta,
     }
-    atomic_write_bytes(path.with_suffix(".json"), json.dumps(meta, indent=2).encode())
+    atomic_write_text(path.with_suffix(".json"), json.dumps(meta, indent=2))
     return path
 
 

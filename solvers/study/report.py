@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .instances import atomic_write_bytes
+from ..atomic_io import atomic_write_bytes, save_figure
 from .runner import ACCURACY_TOL, OUTCOMES, StudyResult
 
 _OPTIMAL = [OUTCOMES.index(s) for s in ("solved", "bound-active", "relaxed")]
@@ -214,7 +214,7 @@ def _figures(result: StudyResult, out: Path) -> dict[str, Path]:
         ax.legend(fontsize=6, ncol=2, loc="lower right")
         fig.tight_layout()
         paths[f"profile_{set_name}"] = out / f"profile_{set_name}.png"
-        fig.savefig(paths[f"profile_{set_name}"])
+        save_figure(fig, paths[f"profile_{set_name}"], dpi=90, bbox_inches=None)
         plt.close(fig)
 
         rows = summarize(result, set_name)
@@ -238,7 +238,7 @@ def _figures(result: StudyResult, out: Path) -> dict[str, Path]:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         paths[f"scatter_{set_name}"] = out / f"scatter_{set_name}.png"
-        fig.savefig(paths[f"scatter_{set_name}"])
+        save_figure(fig, paths[f"scatter_{set_name}"], dpi=90, bbox_inches=None)
         plt.close(fig)
 
     columns: list[tuple[str, str]] = []
@@ -263,7 +263,7 @@ def _figures(result: StudyResult, out: Path) -> dict[str, Path]:
     fig.colorbar(im, ax=ax, fraction=0.03)
     fig.tight_layout()
     paths["failures"] = out / "failures.png"
-    fig.savefig(paths["failures"])
+    save_figure(fig, paths["failures"], dpi=90, bbox_inches=None)
     plt.close(fig)
     return paths
 

@@ -37,10 +37,11 @@ from typing import Any
 
 import numpy as np
 
+from ..atomic_io import atomic_savez, atomic_write_text
 from ..exceptions import ProblemError
 from ..problem import ICBFProblem
 from ..solution import ICBFSolution, Status
-from .instances import InstanceSet, atomic_savez, atomic_write_bytes
+from .instances import InstanceSet
 from .reference import compute_references
 
 __all__ = [
@@ -417,17 +418,15 @@ def _success(
 def _progress(total: int, name: str, set_name: str, enabled: bool) -> Any:
     if not enabled or total == 0:
         return None
-    try:
-        from tqdm import tqdm
-    except ImportError:  # the progress bar is a nicety (the plot extra)
-        return None
+    from tqdm import tqdm
+
     return tqdm(total=total, desc=f"{set_name}: {name}", leave=False, mininterval=0.5)
 
 
 # ------------------------------------------------------------------ storage
 def _save_npz_json(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
-    atomic_savez(path.with_suffix(".npz"), arrays)
-    atomic_write_bytes(path.with_suffix(".json"), json.dumps(meta, indent=2).encode())
+    atomic_savez(path.with_suffix(".npz"), **arrays)
+    atomic_write_text(path.with_suffix(".json"), json.dumps(meta, indent=2))
 
 
 def _load_if_current(path: Path, fingerprint: str, repeats: int | None) -> dict | None:
