@@ -19,3 +19,15 @@ def qp_solver(request: pytest.FixtureRequest) -> str:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread for the duration, restored afterwards (small batches run faster on
+    one thread on a shared machine); used with ``pytest.mark.usefixtures``."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

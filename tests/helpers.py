@@ -1,9 +1,15 @@
-"""Helpers shared by the learning tests (imported as ``helpers``: pytest puts tests/ on
-the path)."""
+"""Helpers shared by the learning and verification tests (imported as ``helpers``: pytest
+puts tests/ on the path). Torch and the verifier are imported where used, so importing this
+module needs neither."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import torch
+
+    from verification import VerifySettings
 
 
 def randomize_normalization(module: Any, seed: int) -> Any:
@@ -19,3 +25,43 @@ def randomize_normalization(module: Any, seed: int) -> Any:
             elif name.endswith("std"):
                 buf.copy_(0.5 + torch.rand(buf.shape, generator=g))
     return module
+
+
+def quiet_settings() -> dict[str, Any]:
+    """VerifySettings fields of a fast run without progress bar or figure planes."""
+    from verification import LipschitzSettings, ReportSettings
+
+    return dict(
+        progress=False,
+        lipschitz=LipschitzSettings(pairs=2000),
+        report=ReportSettings(qp_crosscheck=8, figures=False),
+    )
+
+
+def grid(resolution, **checks) -> VerifySettings:
+    """Quiet settings on a grid of ``resolution`` cells with ``CheckSettings(**checks)``."""
+    from verification import CheckSettings, SamplingSettings, VerifySettings
+
+    return VerifySettings(
+        checks=CheckSettings(**checks),
+        sampling=SamplingSettings(resolution=resolution),
+        **quiet_settings(),
+    )
+
+
+def damping_phi(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """φ = −u: the input relaxes to zero (u̇ = −u + v)."""
+    return -u
+
+
+def mlp(sizes: list[int], act: type, seed: int) -> torch.nn.Sequential:
+    """A float64 MLP with ``act`` between its seeded linear layers."""
+    import torch
+
+    torch.manual_seed(seed)
+    layers: list[torch.nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(torch.nn.Linear(sizes[i], sizes[i + 1]).double())
+        if i < len(sizes) - 2:
+            layers.append(act())
+    return torch.nn.Sequential(*layers)

@@ -25,8 +25,8 @@ from solvers.study import (
     save_instances,
     write_report,
 )
+from solvers.study.measure import OUTCOMES
 from solvers.study.reference import REFERENCE_KKT_TOL, effective_problem
-from solvers.study.runner import OUTCOMES
 
 FIELDS = ("p", "q", "soft", "v_lb", "v_ub", "u", "phi", "u_lb", "u_ub", "lower", "upper")
 

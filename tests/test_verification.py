@@ -6,11 +6,11 @@ import itertools
 import json
 import math
 from dataclasses import replace
-from typing import Any
 
 import numpy as np
 import pytest
 import torch
+from helpers import damping_phi, grid, quiet_settings
 
 from solvers.exceptions import ProblemError
 from verification import (
@@ -23,42 +23,15 @@ from verification import (
     SamplingSettings,
     SobolSampler,
     UniformSampler,
-    VerificationWarning,
     VerifySettings,
-    certify_cells,
-    empirical_lipschitz,
-    margin_lipschitz_bound,
-    network_gradient_lipschitz,
-    network_lipschitz,
     read_report,
     verify_icbf,
 )
 from verification.checks import evaluate_points, run_checks
 from verification.examples import VehicleSoftMinBarrier, vehicle_example
-from verification.lipschitz import LipschitzBound, bounded_margin
 
-QUIET: dict[str, Any] = dict(
-    progress=False,
-    lipschitz=LipschitzSettings(pairs=2000),
-    report=ReportSettings(qp_crosscheck=8, figures=False),
-)
-"""VerifySettings fields of a fast run without progress bar or figure planes."""
-
-
-def grid(resolution, **checks) -> VerifySettings:
-    """Quiet settings on a grid of ``resolution`` cells with ``CheckSettings(**checks)``."""
-    return VerifySettings(
-        checks=CheckSettings(**checks), sampling=SamplingSettings(resolution=resolution), **QUIET
-    )
-
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Small batches run faster on one thread on a shared machine; restored afterwards."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+# Small batches run faster on one torch thread on a shared machine (fixture in conftest.py).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # ----------------------------------------------------------------------------- models
@@ -85,36 +58,6 @@ def ball_barrier(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
 def single_integrator(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return u.clone()
-
-
-def damping_phi(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    return -u
-
-
-def mlp(sizes: list[int], act: type, seed: int) -> torch.nn.Sequential:
-    torch.manual_seed(seed)
-    layers: list[torch.nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(torch.nn.Linear(sizes[i], sizes[i + 1]).double())
-        if i < len(sizes) - 2:
-            layers.append(act())
-    return torch.nn.Sequential(*layers)
-
-
-class XUNet(torch.nn.Module):
-    """A network of (x, u): concatenation, standardisation, then an MLP (affine pre-map)."""
-
-    def __init__(
-        self, n: int, m: int, out: int, act: type, seed: int, width: int = 16, scalar: bool = True
-    ) -> None:
-        super().__init__()
-        self.scalar = scalar
-        self.net = mlp([n + m, width, width, out], act, seed)
-        self.register_buffer("scale", torch.linspace(0.5, 2.0, n + m, dtype=torch.float64))
-
-    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        y = self.net(torch.cat([x, u], -1) * self.get_buffer("scale"))
-        return y[:, 0] if self.scalar else y
 
 
 # ----------------------------------------------------------------------------- samplers
@@ -157,7 +100,9 @@ def test_bad_input_raises_problem_error():
             zero_phi,
             ([0, 0], [1, 1]),
             ([0], [1]),
-            settings=VerifySettings(sampling=SamplingSettings(resolution=3, samples=8), **QUIET),
+            settings=VerifySettings(
+                sampling=SamplingSettings(resolution=3, samples=8), **quiet_settings()
+            ),
         )
     with pytest.raises(ProblemError, match="v_max"):
         CheckSettings(v_max=-1.0)
@@ -362,104 +307,6 @@ def test_qp_feasibility_agrees_with_the_solvers_package():
     assert qp["agreed"] == qp["checked"], qp["disagreements"]
 
 
-# ------------------------------------------------------------------------------ Lipschitz
-
-
-@pytest.mark.parametrize("act", [torch.nn.ReLU, torch.nn.Tanh, torch.nn.Softplus])
-def test_weight_norm_bound_is_never_below_finite_difference_slopes(act):
-    net = XUNet(2, 1, 1, act, seed=1)
-    bound = network_lipschitz(net, 2, 1)
-    lo, hi = np.array([-2.0, -2.0, -1.0]), np.array([2.0, 2.0, 1.0])
-
-    def f(z):
-        with torch.no_grad():
-            return net(z[:, :2], z[:, 2:])
-
-    emp = empirical_lipschitz(f, lo, hi, pairs=20000, seed=4)
-    assert 0 < emp.value <= bound.value
-    if act is torch.nn.ReLU:
-        assert not network_gradient_lipschitz(net, 2, 1).finite
-
-
-def test_margin_bound_is_never_below_finite_difference_slopes():
-    h = XUNet(2, 1, 1, torch.nn.Tanh, seed=2)
-    F = XUNet(2, 1, 2, torch.nn.Tanh, seed=3, scalar=False)
-    phi = XUNet(2, 1, 1, torch.nn.Softplus, seed=5, scalar=False)
-    lo, hi = np.array([-1.0, -1.0, -0.5]), np.array([1.0, 1.0, 0.5])
-    bound = margin_lipschitz_bound(h, F, phi, lo, hi, n=2, gamma=2.0, v_max=1.5)
-    assert bound.finite and bound.method == "weight-norm"
-
-    def g(z):
-        return bounded_margin(h, F, phi, z[:, :2], z[:, 2:], 2.0, 1.5)
-
-    emp = empirical_lipschitz(g, lo, hi, pairs=20000, seed=7)
-    assert 0 < emp.value <= bound.value
-    grad_bound = network_gradient_lipschitz(h, 2, 1)
-    assert grad_bound.finite
-
-
-def test_layered_network_rejects_a_skip_connection():
-    class Skip(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.a = torch.nn.Linear(2, 2).double()
-            self.act = torch.nn.Tanh()
-            self.b = torch.nn.Linear(2, 1).double()
-
-        def forward(self, x, u):
-            z = torch.cat([x, u], -1)
-            return self.b(self.act(self.a(z)) + z)[:, 0]
-
-    with pytest.raises(ProblemError, match="replaying"):
-        network_lipschitz(Skip(), 1, 1)
-
-
-def test_certified_cells_are_those_with_margin_above_l_times_r():
-    margin = np.array([0.5, 0.05, 2.0, -1.0, 3.0])
-    in_S = np.array([True, True, True, True, False])
-    lip = LipschitzBound(2.0, "m", "weight-norm", "test")
-    cert = certify_cells(margin, in_S, lip, cell_radius=0.1, quantity="m")
-    assert cert.cells_in_S == 4 and cert.certified == 2 and cert.fraction == 0.5
-    assert cert.uncertified_index.tolist() == [3, 1]  # worst first
-    assert cert.certified_mask.tolist() == [True, False, True, False, False]
-
-
-def test_grid_certificate_is_sound_on_a_smooth_network():
-    # With the weight-norm bound, a certified cell must have a positive margin at random
-    # points inside it (a sampled check of the certificate's claim).
-    h = XUNet(1, 1, 1, torch.nn.Tanh, seed=11, width=8)
-    with torch.no_grad():
-        h.net[-1].bias += 3.0
-
-    def F(x, u):
-        return u.clone()
-
-    report = verify_icbf(
-        h,
-        F,
-        damping_phi,
-        ([-1.0], [1.0]),
-        ([-1.0], [1.0]),
-        settings=VerifySettings(
-            checks=CheckSettings(gamma=1.0, v_max=1.0),
-            sampling=SamplingSettings(resolution=60),
-            lipschitz=LipschitzSettings(pairs=2000, F_lipschitz=1.0, phi_lipschitz=1.0),
-            report=ReportSettings(qp_crosscheck=8, figures=False),
-            progress=False,
-        ),
-    )
-    cert = report.certificates["bounded_icbf_margin"]
-    assert cert.lipschitz.finite and cert.certified > 0
-    g = GridSampler(ProductBox(([-1.0], [1.0]), ([-1.0], [1.0])), 60)
-    idx = np.flatnonzero(cert.certified_mask)
-    rng = np.random.default_rng(0)
-    centres = g.centers(idx)
-    pts = centres + rng.uniform(-0.5, 0.5, size=centres.shape) * g.spacing
-    zt = torch.as_tensor(pts)
-    margin = bounded_margin(h, F, damping_phi, zt[:, :1], zt[:, 1:], 1.0, 1.0)
-    assert bool((margin > 0).all())
-
-
 # -------------------------------------------------------------------------------- reports
 
 
@@ -496,180 +343,6 @@ def test_report_json_round_trips_and_html_has_the_figures(tmp_path):
     npz = np.load(paths["npz"])
     assert npz["bounded_icbf_condition.x"].shape[1] == 3
     assert not list((tmp_path / "out").glob(".*.tmp"))  # atomic writes leave no temp file
-
-
-# ------------------------------------------------------------ counterexamples and the CLI
-
-
-class _TinyBarrier(torch.nn.Module):
-    def __init__(self) -> None:
-        super().__init__()
-        self.net = mlp([2, 32, 32, 1], torch.nn.Tanh, seed=0)
-
-    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([x, u], -1))[:, 0]
-
-
-def test_counterexample_loop_reduces_grid_violations_and_keeps_the_original():
-    from learning.counterexamples import counterexample_loop
-
-    def F(x, u):
-        return u.clone()
-
-    def phi(x, u):
-        return 1.0 - 2.0 * u
-
-    def labels(x, u):
-        return ((x[:, 0].abs() < 1) & (u[:, 0].abs() < 0.5)).numpy()
-
-    rng = np.random.default_rng(0)
-    X, U = rng.uniform(-1.5, 1.5, (3000, 1)), rng.uniform(-0.8, 0.8, (3000, 1))
-    S = labels(torch.as_tensor(X), torch.as_tensor(U))
-    h = _TinyBarrier()
-    opt = torch.optim.Adam(h.parameters(), 1e-2)
-    xt, ut, st = torch.as_tensor(X), torch.as_tensor(U), torch.as_tensor(S)
-    for _ in range(300):  # labels only: the ICBF condition is never taught
-        v = h(xt, ut)
-        loss = (torch.relu(0.05 - v) * st).mean() + (torch.relu(v + 0.05) * ~st).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    before = [p.detach().clone() for p in h.parameters()]
-    res = counterexample_loop(
-        h,
-        F,
-        phi,
-        ([-1.5], [1.5]),
-        ([-0.8], [0.8]),
-        labels,
-        (X, U, S),
-        gamma=1.0,
-        v_max=1.0,
-        rounds=3,
-        steps=200,
-        lr=2e-3,
-        verifier=lambda hh: verify_icbf(
-            hh,
-            F,
-            phi,
-            ([-1.5], [1.5]),
-            ([-0.8], [0.8]),
-            settings=VerifySettings(
-                checks=CheckSettings(gamma=1.0, v_max=1.0),
-                sampling=SamplingSettings(resolution=60),
-                lipschitz=LipschitzSettings(pairs=200),
-                report=ReportSettings(qp_crosscheck=0, figures=False),
-                progress=False,
-            ),
-            safe=labels,
-        ),
-    )
-    first, best = res.history[0]["violations"], res.final.violations
-    assert first["bounded_icbf_condition"] > 20
-    assert best["bounded_icbf_condition"] < 0.8 * first["bounded_icbf_condition"]
-    # keep_best: the returned barrier is the best round's, and verifies as reported.
-    scores = [
-        r["violations"]["icbf_condition"] + r["violations"]["bounded_icbf_condition"]
-        for r in res.history
-    ]
-    assert scores[res.best_round] == min(scores)
-    again = verify_icbf(
-        res.barrier,
-        F,
-        phi,
-        ([-1.5], [1.5]),
-        ([-0.8], [0.8]),
-        settings=grid(60, gamma=1.0, v_max=1.0),
-        safe=labels,
-    )
-    assert again.violations == best
-    assert (
-        res.residual()["bounded_icbf_condition"] == res.final.violations["bounded_icbf_condition"]
-    )
-    assert res.converged == all(v == 0 for v in res.residual().values())
-    assert [r["round"] for r in res.history] == list(range(len(res.history)))
-    assert all(torch.equal(a, b) for a, b in zip(before, h.parameters()))
-
-
-def _fake_run(tmp_path, name="vehicle"):
-    """A run folder with random networks (plumbing only) and a small D_h."""
-    from learning.checkpoints import save_network, write_run_config
-    from learning.data import angle_indices, system_spec
-    from learning.networks import BarrierNet, DynamicsNet, PolicyNet
-    from safefilter.systems.registry import make_system
-    from solvers.atomic_io import atomic_savez
-
-    torch.manual_seed(0)
-    system = make_system(name, seed=0)
-    n, m, ang = system.state_dim, system.input_dim, angle_indices(system)
-    run = tmp_path / "run"
-    kw = dict(hidden=(16, 16), angle_indices=ang)
-    save_network(DynamicsNet(n, m, **kw), run / "models" / "dynamics")
-    save_network(PolicyNet(n, m, **kw), run / "models" / "policy")
-    save_network(BarrierNet(n, m, **kw), run / "models" / "barrier")
-    write_run_config(
-        run, {"system": system_spec(system), "dt": 0.1, "gamma": 1.0, "gain": 10.0, "seed": 0}
-    )
-    rng = np.random.default_rng(0)
-    x = system.state_box().sample(500, rng)
-    u = system.input_set.bounding_box().padded(0.2).sample(500, rng)
-    safe = system.obstacles.outside(system.position(x)) & system.input_set.contains(u)
-    atomic_savez(run / "data" / "D_h.npz", states=x, inputs=u, safe=safe)
-    return run
-
-
-def test_verify_command_writes_reports_and_refines(tmp_path, capsys):
-    from safefilter.commands.verify import main
-
-    run = _fake_run(tmp_path)
-    out = tmp_path / "out"
-    rc = main(
-        [
-            str(run),
-            "--resolution",
-            "4",
-            "--out",
-            str(out),
-            "--no-progress",
-            "--lipschitz-pairs",
-            "500",
-            "--refine",
-            "1",
-            "--refine-steps",
-            "5",
-        ]
-    )
-    assert rc == 0
-    rep = read_report(out)
-    assert rep["points_checked"] == 4**5
-    assert rep["settings"]["labels"] is True and rep["settings"]["dt"] == 0.1
-    assert rep["command"][:3] == ["safefilter", "verify", str(run)]
-    assert (out / "report.html").exists()
-    ref = json.loads((out / "refined" / "refinement.json").read_text())
-    assert len(ref["history"]) >= 1
-    assert (out / "refined" / "barrier.pt").exists()
-    assert "icbf_condition" in capsys.readouterr().out
-    assert main([str(tmp_path / "missing")]) == 2
-
-
-def test_verify_command_maps_its_flags_to_the_settings(tmp_path, capsys):
-    from safefilter.commands.verify import main
-
-    run = _fake_run(tmp_path)
-    out = tmp_path / "out"
-    flags = ["--no-progress", "--lipschitz-pairs", "300", "--seed", "4", "--chunk-size", "50"]
-    flags += ["--v-max", "2.5", "--p-tol", "1e-5", "--threads", "1"]
-    with pytest.warns(VerificationWarning, match="not a grid"):
-        assert main([str(run), "--samples", "64", "--out", str(out), *flags]) == 0
-    rep = read_report(out)
-    assert rep["points_checked"] == 64 and rep["settings"]["sampler"]["kind"] == "sobol"
-    assert rep["settings"]["sampler"]["seed"] == 4 and rep["settings"]["seed"] == 4
-    assert rep["settings"]["lipschitz_pairs"] == 300 and rep["settings"]["chunk_size"] == 50
-    assert rep["settings"]["v_max"] == 2.5 and rep["settings"]["p_tol"] == 1e-5
-    assert rep["certificates"] == {}  # samples, not a grid
-    capsys.readouterr()
-    assert main([str(run), "--samples", "0", "--out", str(out), "--no-progress"]) == 2
-    assert "SamplingSettings.samples" in capsys.readouterr().err
 
 
 def test_threads_setting_is_restored_and_chunking_does_not_change_the_report():

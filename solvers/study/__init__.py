@@ -11,17 +11,13 @@ timing per solver, with a performance profile. Nothing here imports
 
 from __future__ import annotations
 
+from .configs import SolverConfig, default_configs
 from .hard import HARD_CLASSES, hard_instances
 from .instances import InstanceSet, load_instances, save_instances
+from .measure import run_config
 from .reference import Reference, compute_references, kkt_residual, reference_solution
 from .report import write_report
-from .runner import (
-    SolverConfig,
-    StudyResult,
-    default_configs,
-    run_config,
-    run_study,
-)
+from .runner import StudyResult, run_study
 
 __all__ = [
     "HARD_CLASSES",

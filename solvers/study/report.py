@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from ..atomic_io import atomic_write_bytes, save_figure
-from .runner import ACCURACY_TOL, OUTCOMES, StudyResult
+from .measure import ACCURACY_TOL, OUTCOMES
+from .runner import StudyResult
 
 _OPTIMAL = [OUTCOMES.index(s) for s in ("solved", "bound-active", "relaxed")]
 
