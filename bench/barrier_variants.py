@@ -38,7 +38,8 @@ from typing import Any
 import torch
 
 from learning.checkpoints import load_run, save_network
-from learning.data import angle_indices, labelled_samples, load_dataset, rng_for
+from learning.data import angle_indices, load_dataset, rng_for
+from learning.draws import labelled_samples
 from learning.learned_filter import filter_from_run, guard_options
 from learning.presets import Preset
 from learning.shaping import structured_target

@@ -19,7 +19,8 @@ import torch
 
 from solvers.atomic_io import save_figure
 
-from .data import position_indices, random_input_trajectories, rng_seed
+from .data import position_indices, rng_seed
+from .draws import random_input_trajectories
 from .losses import rk4_torch
 from .presets import DataSettings
 

@@ -34,15 +34,14 @@ from solvers.exceptions import ProblemError
 from .checkpoints import LearnedRun, load_run, read_run_config, write_run_config
 from .data import (
     generate_data,
-    labelled_samples,
     load_dataset,
-    nominal_policy,
     package_version,
     rng_for,
     rng_seed,
     system_from_spec,
     system_spec,
 )
+from .draws import labelled_samples, nominal_policy
 from .figures import figure_barrier, figure_closed_loop, figure_rollouts, model_rollouts
 from .learned_filter import filter_from_run, supervised_filter_from_run
 from .presets import Preset, get_preset

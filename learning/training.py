@@ -13,17 +13,13 @@
 
 Validation splits are drawn from the run's ``"train"`` seed stream; the split
 of D_F and D_c is by trajectory. The best validation state is kept; training
-stops after ``patience`` epochs without improvement. Every epoch is logged to
-``models/NAME_log.csv`` and ``.json``.
+stops after ``patience`` epochs without improvement (``learning.fitting.fit``).
+Every epoch is logged to ``models/NAME_log.csv`` and ``.json``.
 """
 
 from __future__ import annotations
 
-import csv
-import io
-import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +27,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from solvers.atomic_io import atomic_write_json, atomic_write_text
 from solvers.exceptions import ProblemError
 
 from .augment import has_rotation_symmetry, rotated_copies
 from .checkpoints import load_network, save_network
 from .data import angle_indices, load_dataset, rng_for
+from .fitting import TrainingLog, fit, seed_everything, select_device, split_indices, to_tensor
 from .losses import barrier_loss, one_step_loss, rk4_torch
 from .networks import BarrierNet, DynamicsNet, PolicyNet
 from .phi import LearnedPhi
@@ -44,158 +40,12 @@ from .presets import Preset, TrainSettings, get_preset
 from .shaping import structured_target
 
 __all__ = [
-    "select_device",
-    "seed_everything",
-    "TrainingLog",
     "train_dynamics",
     "train_policy",
     "train_barrier",
     "sign_accuracy",
     "train_all",
 ]
-
-
-def select_device(device: str | torch.device | None = None) -> torch.device:
-    """``device`` if given, else CUDA when available, else the CPU."""
-    if device is not None:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def seed_everything(seed: int) -> None:
-    """Seed torch (CPU and CUDA) for a reproducible initialization and batch order."""
-    torch.manual_seed(int(seed))
-
-
-@dataclass
-class TrainingLog:
-    """Per-epoch records of one network's training."""
-
-    name: str
-    rows: list[dict[str, float]] = field(default_factory=list)
-    best_epoch: int = -1
-    best_val: float = math.inf
-    seconds: float = 0.0
-    stopped_early: bool = False
-
-    def summary(self) -> dict[str, Any]:
-        """Best epoch and loss, time, epochs run."""
-        return {
-            "best_epoch": self.best_epoch,
-            "best_val": self.best_val,
-            "epochs": len(self.rows),
-            "seconds": self.seconds,
-            "stopped_early": self.stopped_early,
-            **(
-                {"final": self.rows[self.best_epoch]}
-                if 0 <= self.best_epoch < len(self.rows)
-                else {}
-            ),
-        }
-
-    def write(self, directory: Path) -> None:
-        """``NAME_log.csv`` and ``NAME_log.json`` in ``directory`` (atomically)."""
-        directory.mkdir(parents=True, exist_ok=True)
-        keys = sorted({k for row in self.rows for k in row}, key=lambda k: (k != "epoch", k))
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(self.rows)
-        atomic_write_text(directory / f"{self.name}_log.csv", buf.getvalue())
-        atomic_write_json(
-            directory / f"{self.name}_log.json", {"summary": self.summary(), "epochs": self.rows}
-        )
-
-
-def _split(count: int, fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Shuffled (train, validation) index arrays; at least one of each when count ≥ 2."""
-    perm = rng.permutation(count)
-    n_val = int(round(fraction * count))
-    if count >= 2:
-        n_val = min(max(n_val, 1), count - 1)
-    return perm[n_val:], perm[:n_val]
-
-
-def _fit(
-    model: nn.Module,
-    name: str,
-    n_train: int,
-    settings: TrainSettings,
-    batch_loss: Any,
-    val_loss: Any,
-    progress: bool,
-    device: torch.device,
-    select: Any = None,
-) -> TrainingLog:
-    """Adam with cosine decay and early stopping; keeps the best validation state.
-
-    ``name`` is the network's (``dynamics``, ``policy``, ``barrier``): its batch size,
-    epochs and learning rate are ``settings.<name>_batch``, ``_epochs``, ``_lr``; the
-    early-stopping patience ``settings.<name>_patience`` where set, else ``patience``.
-    ``select(row) -> float`` ranks the epochs' log rows (lower is better; default the
-    validation loss): the best one's state is kept and patience counts from it.
-    """
-    from tqdm.auto import tqdm
-
-    batch = int(getattr(settings, f"{name}_batch"))
-    epochs = int(getattr(settings, f"{name}_epochs"))
-    lr = float(getattr(settings, f"{name}_lr"))
-    own = getattr(settings, f"{name}_patience", None)
-    patience = int(settings.patience if own is None else own)
-
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs, eta_min=lr * settings.lr_decay)
-    log = TrainingLog(name)
-    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    since_best = 0
-    best_score = math.inf
-    start = time.perf_counter()
-    bar = tqdm(range(epochs), desc=f"train {name}", unit="epoch", disable=not progress, leave=False)
-    for epoch in bar:
-        model.train()
-        perm = torch.randperm(n_train, device=device)
-        total, count = 0.0, 0
-        extras: dict[str, float] = {}
-        for i in range(0, n_train, batch):
-            idx = perm[i : i + batch]
-            loss, parts = batch_loss(idx)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(idx)
-            count += len(idx)
-            for k, v in parts.items():
-                extras[f"train_{k}"] = extras.get(f"train_{k}", 0.0) + v * len(idx)
-        sched.step()
-        model.eval()
-        val, val_parts = val_loss()
-        row = {
-            "epoch": epoch,
-            "train_loss": total / max(count, 1),
-            "val_loss": val,
-            "lr": opt.param_groups[0]["lr"],
-            "seconds": time.perf_counter() - start,
-        }
-        row.update({k: v / max(count, 1) for k, v in extras.items()})
-        row.update({f"val_{k}": v for k, v in val_parts.items()})
-        log.rows.append(row)
-        score = val if select is None else float(select(row))
-        if score < best_score:
-            best_score = score
-            log.best_val, log.best_epoch, since_best = val, epoch, 0
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        else:
-            since_best += 1
-        bar.set_postfix(train=f"{row['train_loss']:.3g}", val=f"{val:.3g}")
-        if since_best >= patience:
-            log.stopped_early = True
-            break
-    bar.close()
-    model.load_state_dict(best_state)
-    model.eval()
-    log.seconds = time.perf_counter() - start
-    return log
 
 
 BARRIER_MARGIN = 0.02
@@ -211,10 +61,6 @@ def _saturation_shape(settings: TrainSettings, priority: tuple[int, ...]) -> dic
             "saturation_priority_fraction": settings.policy_priority_fraction,
         }
     return {"saturation_knee": settings.policy_saturation_knee}
-
-
-def _tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
 
 
 # ----------------------------------------------------------------------------- F_θ
@@ -237,14 +83,16 @@ def train_dynamics(
         )
     valid = np.asarray(data.get("valid", np.ones(inputs.shape[:2], dtype=bool)), dtype=bool)
     n, m = states.shape[2], inputs.shape[2]
-    train_tr, val_tr = _split(len(states), settings.validation_fraction, rng_for(seed, "train", 0))
+    train_tr, val_tr = split_indices(
+        len(states), settings.validation_fraction, rng_for(seed, "train", 0)
+    )
 
     def pairs(tr: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         ok = valid[tr]
         return (
-            _tensor(states[tr, :-1][ok], device),
-            _tensor(inputs[tr][ok], device),
-            _tensor(states[tr, 1:][ok], device),
+            to_tensor(states[tr, :-1][ok], device),
+            to_tensor(inputs[tr][ok], device),
+            to_tensor(states[tr, 1:][ok], device),
         )
 
     x, u, xn = pairs(train_tr)
@@ -266,7 +114,7 @@ def train_dynamics(
         ]
         if starts:
             windows = torch.as_tensor(np.asarray(starts), device=device)
-        traj_x, traj_u = _tensor(states, device), _tensor(inputs, device)
+        traj_x, traj_u = to_tensor(states, device), to_tensor(inputs, device)
     gen = torch.Generator(device="cpu").manual_seed(int(seed) + 1)
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
@@ -292,7 +140,7 @@ def train_dynamics(
             out = float(one_step_loss(scaled, xv / scale, uv, xnv / scale, dt))
         return out, {}
 
-    log = _fit(
+    log = fit(
         model,
         "dynamics",
         len(x),
@@ -333,10 +181,12 @@ def train_policy(
         )
     traj = np.asarray(data.get("trajectory", np.arange(len(states))))
     ids = np.unique(traj)
-    train_ids, val_ids = _split(len(ids), settings.validation_fraction, rng_for(seed, "train", 1))
+    train_ids, val_ids = split_indices(
+        len(ids), settings.validation_fraction, rng_for(seed, "train", 1)
+    )
     is_val = np.isin(traj, ids[val_ids])
-    x, u = _tensor(states[~is_val], device), _tensor(inputs[~is_val], device)
-    xv, uv = _tensor(states[is_val], device), _tensor(inputs[is_val], device)
+    x, u = to_tensor(states[~is_val], device), to_tensor(inputs[~is_val], device)
+    xv, uv = to_tensor(states[is_val], device), to_tensor(inputs[is_val], device)
     if len(xv) == 0:
         xv, uv = x, u
     seed_everything(seed + 1)
@@ -365,7 +215,7 @@ def train_policy(
             rmse = float((err**2).sum(-1).mean().sqrt())
         return scaled, {"rmse": rmse}
 
-    log = _fit(
+    log = fit(
         model,
         "policy",
         len(x),
@@ -388,8 +238,8 @@ def sign_accuracy(
         for i in range(0, len(states), batch):
             hs.append(
                 barrier(
-                    _tensor(states[i : i + batch], torch.device("cpu")),
-                    _tensor(inputs[i : i + batch], torch.device("cpu")),
+                    to_tensor(states[i : i + batch], torch.device("cpu")),
+                    to_tensor(inputs[i : i + batch], torch.device("cpu")),
                 ).numpy()
             )
     h = np.concatenate(hs) if hs else np.zeros(0)
@@ -428,10 +278,10 @@ def train_barrier(
             f"D_h must hold states (N, n), inputs (N, m), safe (N,), got "
             f"{states.shape}, {inputs.shape}, {safe_np.shape}"
         )
-    train_idx, val_idx = _split(
+    train_idx, val_idx = split_indices(
         len(states), settings.validation_fraction, rng_for(seed, "train", 2)
     )
-    x_all, u_all = _tensor(states, device), _tensor(inputs, device)
+    x_all, u_all = to_tensor(states, device), to_tensor(inputs, device)
     safe_all = torch.as_tensor(safe_np, device=device)
     dynamics = dynamics.to(device).eval()
     policy = policy.to(device).eval()
@@ -521,7 +371,7 @@ def train_barrier(
         def select(row: dict[str, float]) -> float:
             return (1.0 - row["val_accuracy"]) + 1e-6 * row["val_loss"]
 
-    log = _fit(
+    log = fit(
         model,
         "barrier",
         len(tr),

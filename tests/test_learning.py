@@ -13,14 +13,8 @@ torch = pytest.importorskip("torch")
 
 import learning  # noqa: E402
 from learning.checkpoints import load_network, load_run, save_network  # noqa: E402
-from learning.data import (  # noqa: E402
-    expert_trajectories,
-    generate_data,
-    label_safe,
-    labelled_samples,
-    load_dataset,
-    rng_for,
-)
+from learning.data import generate_data, load_dataset, rng_for  # noqa: E402
+from learning.draws import expert_trajectories, label_safe, labelled_samples  # noqa: E402
 from learning.learned_filter import filter_from_modules  # noqa: E402
 from learning.networks import BarrierNet, DynamicsNet, PolicyNet  # noqa: E402
 from learning.phi import LearnedPhi  # noqa: E402
@@ -459,7 +453,7 @@ def test_changing_one_data_set_leaves_the_others_on_disk(tmp_path):
     assert changed == {"D_F"}
     meta = json.loads(paths["D_F"].with_suffix(".json").read_text())
     assert meta["exploration"] == {"feedback": True, "noise_bound": 1.0}
-    from learning.data import exploration_spec
+    from learning.draws import exploration_spec
     from safefilter.systems.registry import make_system
 
     quad = make_system("quadrotor")

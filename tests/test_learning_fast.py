@@ -138,8 +138,8 @@ def test_early_stopping_uses_the_networks_own_patience() -> None:
     """A validation loss that never improves after epoch 0 stops after ``patience``
     more epochs; ``barrier_patience`` overrides it for h_θ only, and the best (epoch-0)
     weights are restored."""
+    from learning.fitting import fit
     from learning.presets import TrainSettings
-    from learning.training import _fit
 
     def run(name: str, **kw: int) -> tuple[int, bool]:
         torch.manual_seed(0)
@@ -156,7 +156,7 @@ def test_early_stopping_uses_the_networks_own_patience() -> None:
             return model(torch.ones(len(idx), 2)).pow(2).mean(), {}
 
         settings = TrainSettings(barrier_epochs=50, policy_epochs=50, **kw)
-        log = _fit(model, name, 8, settings, batch_loss, val_loss, False, torch.device("cpu"))
+        log = fit(model, name, 8, settings, batch_loss, val_loss, False, torch.device("cpu"))
         restored = all(torch.equal(first[k], v) for k, v in model.state_dict().items())
         return len(log.rows), restored
 
@@ -169,8 +169,8 @@ def test_a_selection_key_keeps_the_epoch_it_ranks_best_not_the_lowest_loss() -> 
     """Validation loss falls every epoch while the validation accuracy peaks at epoch 2:
     by default the last (lowest-loss) epoch is kept, with ``select`` ranking by the
     accuracy the epoch-2 weights are restored and patience counts from epoch 2."""
+    from learning.fitting import fit
     from learning.presets import TrainSettings
-    from learning.training import _fit
 
     def run(select: Any) -> tuple[int, int, bool]:
         torch.manual_seed(0)
@@ -187,7 +187,7 @@ def test_a_selection_key_keeps_the_epoch_it_ranks_best_not_the_lowest_loss() -> 
             return model(torch.ones(len(idx), 2)).pow(2).mean(), {}
 
         settings = TrainSettings(barrier_epochs=8, patience=3)
-        log = _fit(
+        log = fit(
             model, "barrier", 8, settings, batch_loss, val_loss, False, torch.device("cpu"), select
         )
         kept = seen[log.best_epoch]

@@ -47,7 +47,7 @@ def test_stabilised_exploration_keeps_random_input_data_in_the_box(system: str) 
     the feedback), and with feedback the recorded inputs are more than the noise."""
     import dataclasses
 
-    from learning.data import random_input_trajectories
+    from learning.draws import random_input_trajectories
     from learning.presets import get_preset
     from safefilter.systems.registry import make_system
 

@@ -190,7 +190,7 @@ RANDOM_INPUT_SCALE = 0.25
 normalized deviations tumble the airframe past the Euler singularity within a second."""
 RANDOM_FEEDBACK = True
 """[choice] Both airframes' random-input data add the noise to the go-to-goal PD law
-aimed at random waypoints (``learning.data``). With open-loop noise (scale 0.1) the
+aimed at random waypoints (``learning.draws``). With open-loop noise (scale 0.1) the
 airframe drifts out of the box and F_θ never sees the states the closed loop visits
 (measured on the ``small`` run: median 10 s rollout position error 348 m)."""
 
