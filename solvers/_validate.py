@@ -25,7 +25,10 @@ def as_float_array(name: str, value: Any, shape: tuple[int, ...] | None = None) 
 def as_bound_array(name: str, value: Any, m: int, fill: float) -> np.ndarray:
     """Return a bound vector of shape (m,); None means unbounded (``fill`` = ±inf).
 
-    NaN is rejected; +inf / -inf are allowed (a one-sided bound).
+    NaN is rejected. Infinity is allowed only on its own side (no bound there):
+    a lower bound (``fill = -inf``) may hold -inf but not +inf, an upper bound
+    (``fill = +inf``) may hold +inf but not -inf; the wrong-side value would
+    leave no feasible point, or would be read as "unbounded" by some back-ends.
     """
     if value is None:
         return np.full(m, fill)
@@ -39,4 +42,8 @@ def as_bound_array(name: str, value: Any, m: int, fill: float) -> np.ndarray:
         raise ProblemError(f"{name} must have shape ({m},) with m={m}, got {arr.shape}")
     if np.any(np.isnan(arr)):
         raise ProblemError(f"{name} must not contain NaN, got {arr!r}")
+    wrong = np.inf if fill < 0 else -np.inf
+    if np.any(arr == wrong):
+        ok, bad = ("-inf", "+inf") if fill < 0 else ("+inf", "-inf")
+        raise ProblemError(f"{name} may hold {ok} (no bound) but not {bad}, got {arr!r}")
     return arr

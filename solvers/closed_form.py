@@ -6,7 +6,11 @@ eq. for v*)::
     v* = max(q, 0) / ‖p‖² · p
 
 Where ``‖p‖² ≤ eps`` and ``q > 0`` no v satisfies the row: the result is
-``v = 0`` with the infeasible flag set, never a division by zero. With a
+``v = 0`` with the infeasible flag set, never a division by zero. Where ‖p‖²
+overflows (‖p‖ ≳ 1e154 in float64) v is computed from ``p/‖p‖_∞`` instead, so
+the answer stays right; where v itself is too large to represent (q/‖p‖ beyond
+the float range) it is ``v = 0`` with the infeasible flag set, never inf or NaN.
+Ordinary p take the plain formula, bit for bit. With a
 slack of weight ρ (``min ‖v‖² + ρs²``, ``pᵀv + s ≥ q``, ``s ≥ 0``) the
 solution is ``v = max(q,0) p / (‖p‖² + 1/ρ)``, ``s = max(q,0) / (ρ‖p‖² + 1)``.
 """
@@ -61,8 +65,13 @@ def closed_form(p: Any, q: Any, *, return_info: bool = False, eps: float = P_NOR
             v = np.zeros_like(p)
             infeasible = True
         else:
-            v = p * (qq / pp)
-            infeasible = False
+            if pp == math.inf:  # p finite but ‖p‖² overflows: scale by ‖p‖_∞
+                s = float(np.max(np.abs(p)))
+                ps = p / s
+                p, pp, qq = ps, float(ps @ ps), qq / s
+            scale = qq / pp
+            infeasible = not math.isfinite(scale)  # v beyond the float range
+            v = np.zeros_like(p) if infeasible else p * scale
         return (v, np.bool_(infeasible)) if return_info else v
     return _closed_form_numpy(p, q, return_info, eps)
 
@@ -89,6 +98,17 @@ def _closed_form_numpy(p: Any, q: Any, return_info: bool, eps: float) -> Any:
     infeasible = (pp <= eps) & (q > 0)
     scale = np.where(pp > eps, qpos / np.where(pp > eps, pp, 1), 0).astype(p.dtype)
     v = scale[..., None] * p
+    big = np.isinf(pp)
+    if np.any(big):  # p finite but ‖p‖² overflows: those rows use p / ‖p‖_∞
+        s = np.where(big, np.max(np.abs(p), axis=-1), 1).astype(p.dtype)
+        ps = p / s[..., None]
+        pps = np.einsum("...i,...i->...", ps, ps)
+        v_big = ((qpos / s) / pps).astype(p.dtype)[..., None] * ps
+        v = np.where(big[..., None], v_big, v)
+    over = ~np.all(np.isfinite(v), axis=-1)
+    if np.any(over):  # v beyond the float range: flagged, never inf or NaN
+        infeasible = infeasible | over
+        v = np.where(over[..., None], 0, v).astype(p.dtype)
     return (v, infeasible) if return_info else v
 
 
@@ -109,8 +129,19 @@ def _closed_form_torch(p: Any, q: Any, return_info: bool, eps: float) -> Any:
     ok = pp > eps
     scale = torch.where(ok, torch.relu(q) / torch.where(ok, pp, torch.ones_like(pp)), 0.0)
     v = scale.unsqueeze(-1) * p
+    infeasible = (~ok) & (q > 0)
+    big = torch.isinf(pp)
+    if bool(big.any()):  # p finite but ‖p‖² overflows: those rows use p / ‖p‖_∞
+        s = torch.where(big, p.detach().abs().amax(-1), torch.ones_like(pp))
+        ps = p / s.unsqueeze(-1)
+        v_big = (torch.relu(q) / s / (ps * ps).sum(-1)).unsqueeze(-1) * ps
+        v = torch.where(big.unsqueeze(-1), v_big, v)
+    over = ~torch.isfinite(v).all(-1)
+    if bool(over.any()):  # v beyond the float range: flagged, never inf or NaN
+        infeasible = infeasible | over
+        v = torch.where(over.unsqueeze(-1), torch.zeros_like(v), v)
     if return_info:
-        return v, (~ok) & (q > 0)
+        return v, infeasible
     return v
 
 

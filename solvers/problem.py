@@ -229,9 +229,13 @@ class ICBFProblem:
         """Build without validation, from arrays the caller has already checked.
 
         For the filter's hot path: ``p`` (k, m) and ``q`` (k,) finite float64,
-        ``soft`` bool (k,), and the combined box ``lower ≤ v ≤ upper`` (m,).
-        A caller that knows them may pass ``soft_index`` (``flatnonzero(soft)``),
-        ``bounded=False`` (no finite bound) and ``structure`` to skip recomputing them.
+        ``soft`` bool (k,), and the combined box ``lower ≤ v ≤ upper`` (m,), with
+        ``lower`` free of NaN and +inf and ``upper`` free of NaN and -inf (±inf only
+        on its own side, as the constructor requires; nothing here checks it). The
+        filter meets this: its rate and input bounds are validated when it is built,
+        and it combines them with a finite u and φ. A caller that knows them may pass
+        ``soft_index`` (``flatnonzero(soft)``), ``bounded=False`` (no finite bound) and
+        ``structure`` to skip recomputing them.
         """
         self = object.__new__(cls)
         d = self.__dict__

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-from .exceptions import SolverNotFoundError
+import numpy as np
+
+from .exceptions import ProblemError, SolverNotFoundError
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
 
@@ -116,8 +118,15 @@ def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> IC
     """Solve the filter QP with the named back-end (default ``DEFAULT_SOLVER``).
 
     In the exact slack mode (the default) a problem with soft rows is first
-    solved with every row hard; only if that is infeasible is the penalised
-    QP solved, so the returned slack is nonzero only when it has to be.
+    solved with every row hard; only if that is not solved (infeasible, or the
+    back-end failed on it) is the penalised QP solved, so the returned slack is
+    nonzero only when it has to be.
+
+    A back-end is not trusted blindly: one that raises (other than a
+    ProblemError about the data), returns something that is not an
+    ICBFSolution, or a v / slack of the wrong shape or not finite gives the
+    fallback (``solvers.fallback``) with status solver-failed and a message
+    saying what the back-end did.
     """
     backend = get_backend(default_solver() if solver is None else solver)
     if problem.bounds_empty:
@@ -133,14 +142,66 @@ def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> IC
             message="rate and input bounds leave no feasible v; fallback used",
         )
     if problem.n_soft == 0 or problem.slack_mode == "penalty":
-        return backend.solve(problem, **options)
-    first = backend.solve(problem.hardened, **options)
-    if first.status is not Status.INFEASIBLE:
+        return _call(backend, problem, options)
+    first = _call(backend, problem.hardened, options)
+    if first.status not in _RETRY:
         return first
-    second = backend.solve(problem, **options)
+    second = _call(backend, problem, options)
     if second.optimal:
         return _with_time(second, first.solve_time + second.solve_time)
     return second
+
+
+_RETRY = (Status.INFEASIBLE, Status.SOLVER_FAILED)
+"""Outcomes of the exact mode's hard phase after which the penalised QP is solved."""
+
+
+def _call(backend: Backend, problem: ICBFProblem, options: dict[str, Any]) -> ICBFSolution:
+    """``backend.solve``, with whatever it does wrong turned into a flagged fallback."""
+    try:
+        sol = backend.solve(problem, **options)
+    except ProblemError:
+        raise  # the data (or the choice of back-end) is wrong: the caller must know
+    except Exception as exc:
+        return _failed(problem, backend, f"raised {type(exc).__name__}: {exc}")
+    if not isinstance(sol, ICBFSolution):
+        return _failed(problem, backend, f"returned {type(sol).__name__}, not an ICBFSolution")
+    why = _unusable(sol, problem)
+    if why:
+        return _failed(problem, backend, why, sol.solve_time)
+    return sol
+
+
+def _unusable(sol: ICBFSolution, problem: ICBFProblem) -> str:
+    """'' for a well-formed solution, else what is wrong with it (cheap: the hot path)."""
+    if not isinstance(sol.status, Status):
+        return f"returned status {sol.status!r}, not a Status"
+    v, s = sol.v, sol.slack
+    if not isinstance(v, np.ndarray) or v.shape != (problem.m,):
+        return f"returned v of shape {np.shape(v)}, expected ({problem.m},)"
+    if not isinstance(s, np.ndarray) or s.shape != (problem.k,):
+        return f"returned slack of shape {np.shape(s)}, expected ({problem.k},)"
+    try:
+        finite = bool(np.isfinite(v).all() and np.isfinite(s).all())
+    except TypeError:
+        finite = False
+    if not finite:
+        return "returned a non-finite v or slack"
+    return ""
+
+
+def _failed(
+    problem: ICBFProblem, backend: Backend, why: str, solve_time: float = 0.0
+) -> ICBFSolution:
+    from ._finalize import _fallback
+
+    name = str(getattr(backend, "name", type(backend).__name__))
+    try:
+        seconds = float(solve_time)
+    except (TypeError, ValueError):
+        seconds = 0.0
+    message = f"back-end {name!r} {why}; fallback v used"
+    return _fallback(problem, Status.SOLVER_FAILED, name, seconds, None, message)
 
 
 def _with_time(sol: ICBFSolution, seconds: float) -> ICBFSolution:

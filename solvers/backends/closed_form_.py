@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from .._finalize import finalize
-from ..closed_form import P_NORM_EPS, closed_form_slack
+from ..closed_form import P_NORM_EPS, closed_form, closed_form_slack
 from ..exceptions import ProblemError
 from ..problem import ICBFProblem
 from ..registry import register
@@ -38,9 +38,17 @@ class ClosedFormBackend:
         elif pp <= P_NORM_EPS:
             w = None
         else:
-            w = p * (q / pp)
+            v, too_large = closed_form(p, q, return_info=True)  # scaled where ‖p‖² overflows
+            w = None if too_large else v
         elapsed = time.perf_counter() - start
-        msg = "‖p‖ ≈ 0 and q > 0: no v satisfies the row" if w is None else ""
+        if w is None:
+            msg = (
+                "‖p‖ ≈ 0 and q > 0: no v satisfies the row"
+                if pp <= P_NORM_EPS
+                else "the minimum-norm v is too large to represent (q/‖p‖ overflows)"
+            )
+        else:
+            msg = ""
         return finalize(problem, w, self.name, elapsed, message=msg)
 
 

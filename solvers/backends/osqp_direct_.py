@@ -128,10 +128,13 @@ class OSQPWorkspace:
         if status in (self._solved, self._inaccurate):
             w = x
         elif status == self._max_iter:
-            # The last iterate is often usable: finalize() accepts it only if it passes
-            # the feasibility check, and the message says it is not certified optimal.
-            w = x
-            message = "OSQP reached its iteration limit; last iterate checked for feasibility"
+            # Not converged: the last iterate may be feasible but is not the optimum, so
+            # it must not be reported as solved. The fallback is used instead.
+            w = None
+            message = (
+                f"OSQP reached its iteration limit ({info.iter} iterations) without "
+                "converging; fallback v used"
+            )
         else:
             w = None
             message = f"OSQP status: {info.status}"
