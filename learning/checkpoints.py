@@ -17,6 +17,7 @@ file and the fix.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from solvers.atomic_io import atomic_write, atomic_write_json
 from solvers.exceptions import ProblemError
 
 from .data import package_version, system_from_spec
-from .networks import build_network
+from .networks import build_network, check_state_shapes
 from .phi import LearnedPhi
 
 __all__ = [
@@ -101,13 +102,16 @@ def load_network(
                 f"checkpoint {pt} has {key}={arch.get(key)!r}, expected {want!r}: it belongs "
                 "to another system or network; retrain or point at the right run folder"
             )
-    module = build_network(arch)
+    # Read the weights first and check the architecture against them, so a wrong or
+    # tampered JSON (a negative or huge width) fails before anything is allocated.
     try:
         state = torch.load(pt, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle/zip errors, EOFError, RuntimeError
         raise ProblemError(f"checkpoint {pt} is corrupt ({err}); retrain it") from err
     if not isinstance(state, dict):
         raise ProblemError(f"checkpoint {pt} does not hold a state dict")
+    check_state_shapes(arch, state, source=f"checkpoint {meta_path} (weights {pt.name})")
+    module = build_network(arch)
     try:
         module.load_state_dict(state, strict=True)
     except RuntimeError as err:
@@ -136,6 +140,17 @@ def read_run_config(run_dir: Path | str) -> dict[str, Any]:
             config[key]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ProblemError(f"{path} is corrupt or incomplete ({err})") from err
+    for key in ("dt", "gamma", "gain"):
+        value = config[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ProblemError(f"{path}: {key} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ProblemError(f"{path}: {key} must be finite, got {value!r}")
+    seed = config["seed"]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ProblemError(f"{path}: seed must be a non-negative integer, got {seed!r}")
+    if not isinstance(config["system"], dict):
+        raise ProblemError(f"{path}: system must be a JSON object, got {config['system']!r}")
     return config
 
 

@@ -4,7 +4,9 @@ docs/design.md §3. Every data set is generated in shards, each from its own see
 ``SeedSequence([seed, stream, shard])``, so the result is the same for a seed
 whatever the number of worker processes. Shards are ``.npz`` files written
 atomically (``solvers.atomic_io``) under ``DATA_DIR/shards/NAME/``; a rerun
-skips the shards already on disk and the merged file when its metadata match.
+skips the shards already on disk and the merged file when its metadata match
+and it reads back in full with the recorded array shapes (a truncated or
+corrupt file, shard or merged, is made again).
 How each shard is drawn is ``learning.draws``.
 
 - **D_F** ``states`` (N, K+1, n), ``inputs`` (N, K, m), ``valid`` (N, K): the true
@@ -264,7 +266,7 @@ def generate_data(
         final = data_dir / f"{dataset}.npz"
         meta_path = final.with_suffix(".json")
         old = _read_json(meta_path)
-        if final.exists() and old is not None and _same(old, meta):
+        if old is not None and _same(old, meta) and _npz_ok(final, old.get("arrays")):
             out[dataset] = final
             continue
         shard_dir = data_dir / "shards" / dataset
@@ -287,7 +289,7 @@ def generate_data(
             )
             for i in range(math.ceil(total / per))
         ]
-        todo = [s for s in shards if not _shard_ok(Path(s.path))]
+        todo = [s for s in shards if not _npz_ok(Path(s.path))]
         start = time.perf_counter()
         _run_shards(todo, len(shards), workers, progress, dataset)
         arrays = _merge(dataset, [Path(s.path) for s in shards])
@@ -354,14 +356,22 @@ def _same(old: dict[str, Any], new: dict[str, Any]) -> bool:
     ) == dump(_relevant_settings(dataset, new.get("settings")))
 
 
-def _shard_ok(path: Path) -> bool:
+def _npz_ok(path: Path, shapes: dict[str, Any] | None = None) -> bool:
+    """True when ``path`` (a shard or a merged data set) reads back in full and, when
+    ``shapes`` (its metadata's ``arrays``) is given, holds exactly those arrays."""
     if not path.exists():
         return False
     try:
-        load_dataset(path)
+        arrays = load_dataset(path)
     except ProblemError:
         return False
-    return True
+    if shapes is None:
+        return True
+    try:
+        want = {str(k): [int(n) for n in v] for k, v in dict(shapes).items()}
+    except (TypeError, ValueError):
+        return False
+    return {k: list(v.shape) for k, v in arrays.items()} == want
 
 
 def _run_shards(todo: list[_Shard], total: int, workers: int, progress: bool, name: str) -> None:

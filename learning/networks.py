@@ -21,7 +21,16 @@ from torch import nn
 
 from solvers.exceptions import ProblemError
 
-__all__ = ["MLP", "DynamicsNet", "PolicyNet", "BarrierNet", "build_network", "NETWORKS"]
+__all__ = [
+    "MLP",
+    "DynamicsNet",
+    "PolicyNet",
+    "BarrierNet",
+    "build_network",
+    "state_shapes",
+    "check_state_shapes",
+    "NETWORKS",
+]
 
 _ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "softplus": nn.Softplus}
 
@@ -329,8 +338,100 @@ def _arch(module: Any) -> dict[str, Any]:
     }
 
 
+def _positive_int(value: Any, field: str, source: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ProblemError(f"{source}: {field} must be a positive integer, got {value!r}")
+    return value
+
+
+def state_shapes(arch: dict[str, Any], source: str = "architecture") -> dict[str, tuple[int, ...]]:
+    """The tensor shapes of the state dict of the network ``arch`` describes.
+
+    Checks the fields that fix the sizes (``kind``, ``state_dim``, ``input_dim``,
+    ``hidden``, ``angle_indices``) without allocating anything; a bad value raises
+    ProblemError naming ``source`` and the field.
+    """
+    if not isinstance(arch, dict):
+        raise ProblemError(f"{source}: the architecture must be a JSON object, got {arch!r}")
+    kind = arch.get("kind")
+    if kind not in NETWORKS:
+        raise ProblemError(f"{source}: kind must be one of {sorted(NETWORKS)}, got {kind!r}")
+    n = _positive_int(arch.get("state_dim"), "state_dim", source)
+    m = _positive_int(arch.get("input_dim"), "input_dim", source)
+    hidden = arch.get("hidden")
+    if not isinstance(hidden, (list, tuple)):
+        raise ProblemError(f"{source}: hidden must be a list of layer widths, got {hidden!r}")
+    widths = [_positive_int(h, f"hidden[{i}]", source) for i, h in enumerate(hidden)]
+    angles = arch.get("angle_indices", [])
+    if not isinstance(angles, (list, tuple)) or not all(
+        isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in angles
+    ):
+        raise ProblemError(
+            f"{source}: angle_indices must be state indices in [0, {n}), got {angles!r}"
+        )
+    plain = sum(1 for i in range(n) if i not in set(angles))
+    in_dim = plain + 2 * len(angles) + (0 if kind == "policy" else m)
+    out_dim = {"dynamics": n, "policy": m, "barrier": 1}[kind]
+    shapes: dict[str, tuple[int, ...]] = {
+        "features.mean": (in_dim,),
+        "features.std": (in_dim,),
+    }
+    width = in_dim
+    for i, h in enumerate([*widths, out_dim]):
+        shapes[f"mlp.net.{2 * i}.weight"] = (h, width)
+        shapes[f"mlp.net.{2 * i}.bias"] = (h,)
+        width = h
+    if kind == "barrier":
+        shapes["out_scale"] = ()
+    else:
+        shapes["out_mean"] = (out_dim,)
+        shapes["out_std"] = (out_dim,)
+    return shapes
+
+
+def check_state_shapes(
+    arch: dict[str, Any], state: dict[str, Any], source: str = "architecture"
+) -> None:
+    """Raise ProblemError unless ``state`` (a state dict) has the tensors ``arch`` implies.
+
+    The message names ``source``, the architecture field that disagrees and what the
+    state dict holds, so a wrong or tampered file fails before any network is built.
+    """
+    want = state_shapes(arch, source)
+    missing = sorted(set(want) - set(state))
+    extra = sorted(set(state) - set(want))
+    if missing or extra:
+        raise ProblemError(
+            f"{source}: hidden={arch.get('hidden')!r} does not match the weights: the "
+            f"architecture expects the tensors {sorted(want)}, the state dict has "
+            f"{sorted(state)} (missing {missing}, unexpected {extra})"
+        )
+    n_hidden = len(arch["hidden"])
+    for key, shape in want.items():
+        got = tuple(getattr(state[key], "shape", ()))
+        if got == shape:
+            continue
+        field = "state_dim/input_dim"
+        if key.startswith("features."):
+            field = "state_dim/input_dim/angle_indices"
+        elif key.startswith("mlp.net."):
+            layer = int(key.split(".")[2]) // 2
+            rows_differ = got[:1] != shape[:1]
+            if not rows_differ:  # the input width of this layer
+                layer -= 1
+            if 0 <= layer < n_hidden:
+                field = f"hidden[{layer}]"
+            elif layer < 0:
+                field = "state_dim/input_dim/angle_indices"
+        raise ProblemError(
+            f"{source}: {field} does not match the weights: the architecture expects "
+            f"{key} of shape {shape}, the state dict has {got}"
+        )
+
+
 def build_network(arch: dict[str, Any]) -> nn.Module:
-    """A fresh network from its ``architecture()`` dict."""
+    """A fresh network from its ``architecture()`` dict (its sizes checked first)."""
+    state_shapes(arch)
     try:
         cls = NETWORKS[arch["kind"]]
         extra = (

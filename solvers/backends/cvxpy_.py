@@ -7,6 +7,7 @@ costs and serves as an independent cross-check of the explicit matrices.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from typing import Any
 
 import cvxpy as cp
@@ -18,6 +19,10 @@ from ..registry import register
 from ..solution import ICBFSolution
 
 SETTINGS: dict[str, Any] = dict(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10)
+
+MAX_MODELS = 32
+"""How many compiled models (one per problem structure) the back-end keeps; beyond it
+the least recently used model is dropped and rebuilt when its structure comes back."""
 
 
 class _Model:
@@ -66,21 +71,38 @@ class _Model:
 
 
 class CvxpyBackend:
-    """cvxpy with Parameters (DPP), one compiled model per problem structure."""
+    """cvxpy with Parameters (DPP), one compiled model per problem structure.
+
+    The models live in an LRU cache of at most ``max_models`` structures
+    (``MAX_MODELS`` by default), so a stream of ever new structures keeps the
+    memory bounded.
+    """
 
     name = "cvxpy"
 
-    def __init__(self) -> None:
-        self._models: dict[tuple, _Model] = {}
+    def __init__(self, max_models: int = MAX_MODELS) -> None:
+        if int(max_models) < 1:
+            raise ValueError(f"max_models must be >= 1, got {max_models}")
+        self.max_models = int(max_models)
+        self._models: OrderedDict[tuple, _Model] = OrderedDict()
+
+    def _model(self, problem: ICBFProblem) -> _Model:
+        key = problem.structure
+        model = self._models.get(key)
+        if model is None:
+            model = self._models[key] = _Model(problem)
+            while len(self._models) > self.max_models:
+                self._models.popitem(last=False)
+        else:
+            self._models.move_to_end(key)
+        return model
 
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
         settings = {**SETTINGS, **options}
         if settings.get("solver") != "CLARABEL":
             settings.pop("tol_gap_abs", None)
             settings.pop("tol_gap_rel", None)
-        model = self._models.get(problem.structure)
-        if model is None:
-            model = self._models[problem.structure] = _Model(problem)
+        model = self._model(problem)
         start = time.perf_counter()
         message = ""
         try:
