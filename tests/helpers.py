@@ -65,3 +65,23 @@ def mlp(sizes: list[int], act: type, seed: int) -> torch.nn.Sequential:
         if i < len(sizes) - 2:
             layers.append(act())
     return torch.nn.Sequential(*layers)
+
+
+TINY_DATA = {
+    "n_random": 6,
+    "random_horizon": 2.0,
+    "n_expert": 4,
+    "expert": "nominal",
+    "n_labelled": 400,
+    "n_labelled_test": 200,
+    "shard_size": 3,
+}
+"""Data settings of the ``tiny`` preset: a few trajectories and samples, 3 per shard."""
+
+
+def tiny_preset(**fields: Any) -> Any:
+    """The ``small`` preset shrunk to ``TINY_DATA``, renamed ``tiny``; ``fields`` are
+    further ``Preset.replace`` groups (``train={...}``, ``evaluation={...}``)."""
+    from learning.presets import get_preset
+
+    return get_preset("small").replace(name="tiny", data=TINY_DATA, **fields)

@@ -93,6 +93,8 @@ def test_cvxpy_bounded_cache_agrees_with_another_backend_on_bounded_problems() -
 
 torch = pytest.importorskip("torch")
 
+from helpers import tiny_preset  # noqa: E402
+
 from learning.checkpoints import load_network, read_run_config, save_network  # noqa: E402
 from learning.networks import BarrierNet, build_network  # noqa: E402
 
@@ -197,23 +199,6 @@ def test_a_good_run_json_reads_back(tmp_path) -> None:
 # --------------------------------------------------------------------- data files
 
 
-def _tiny():
-    from learning.presets import get_preset
-
-    return get_preset("small").replace(
-        name="tiny",
-        data={
-            "n_random": 6,
-            "random_horizon": 2.0,
-            "n_expert": 4,
-            "expert": "nominal",
-            "n_labelled": 400,
-            "n_labelled_test": 200,
-            "shard_size": 3,
-        },
-    )
-
-
 @pytest.mark.parametrize("keep_shards", [True, False])
 def test_a_truncated_merged_data_set_is_made_again(tmp_path, keep_shards) -> None:
     import shutil
@@ -222,7 +207,7 @@ def test_a_truncated_merged_data_set_is_made_again(tmp_path, keep_shards) -> Non
     from safefilter import Vehicle
 
     torch.set_num_threads(1)
-    vehicle, tiny = Vehicle(), _tiny()
+    vehicle, tiny = Vehicle(), tiny_preset()
     kw: dict[str, Any] = dict(seed=3, workers=1, progress=False, datasets=("D_F", "D_h"))
     paths = generate_data(tmp_path, vehicle, tiny, **kw)
     good = {name: load_dataset(path) for name, path in paths.items()}
@@ -248,7 +233,7 @@ def test_a_merged_data_set_whose_shapes_disagree_with_its_metadata_is_made_again
     from safefilter import Vehicle
     from solvers.atomic_io import atomic_savez
 
-    vehicle, tiny = Vehicle(), _tiny()
+    vehicle, tiny = Vehicle(), tiny_preset()
     kw: dict[str, Any] = dict(seed=3, workers=1, progress=False, datasets=("D_h",))
     path = generate_data(tmp_path, vehicle, tiny, **kw)["D_h"]
     good = load_dataset(path)

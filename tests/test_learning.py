@@ -11,6 +11,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from helpers import tiny_preset  # noqa: E402
+
 import learning  # noqa: E402
 from learning.checkpoints import load_network, load_run, save_network  # noqa: E402
 from learning.data import generate_data, load_dataset, rng_for  # noqa: E402
@@ -27,17 +29,7 @@ from solvers.exceptions import ProblemError  # noqa: E402
 
 torch.set_num_threads(1)
 
-TINY = get_preset("small").replace(
-    name="tiny",
-    data={
-        "n_random": 6,
-        "random_horizon": 2.0,
-        "n_expert": 4,
-        "expert": "nominal",
-        "n_labelled": 400,
-        "n_labelled_test": 200,
-        "shard_size": 3,
-    },
+TINY = tiny_preset(
     train={"dynamics_epochs": 3, "policy_epochs": 3, "barrier_epochs": 3},
     evaluation={"n_starts": 2, "n_rollouts": 3, "horizon": 1.0, "modes": ("closed_form",)},
 )
