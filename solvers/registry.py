@@ -118,9 +118,8 @@ def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> IC
     """Solve the filter QP with the named back-end (default ``DEFAULT_SOLVER``).
 
     In the exact slack mode (the default) a problem with soft rows is first
-    solved with every row hard; only if that is not solved (infeasible, or the
-    back-end failed on it) is the penalised QP solved, so the returned slack is
-    nonzero only when it has to be.
+    solved with every row hard; only if that is infeasible is the penalised
+    QP solved, so the returned slack is nonzero only when it has to be.
 
     A back-end is not trusted blindly: one that raises (other than a
     ProblemError about the data), returns something that is not an
@@ -144,16 +143,12 @@ def solve(problem: ICBFProblem, solver: str | None = None, **options: Any) -> IC
     if problem.n_soft == 0 or problem.slack_mode == "penalty":
         return _call(backend, problem, options)
     first = _call(backend, problem.hardened, options)
-    if first.status not in _RETRY:
+    if first.status is not Status.INFEASIBLE:
         return first
     second = _call(backend, problem, options)
     if second.optimal:
         return _with_time(second, first.solve_time + second.solve_time)
     return second
-
-
-_RETRY = (Status.INFEASIBLE, Status.SOLVER_FAILED)
-"""Outcomes of the exact mode's hard phase after which the penalised QP is solved."""
 
 
 def _call(backend: Backend, problem: ICBFProblem, options: dict[str, Any]) -> ICBFSolution:

@@ -183,24 +183,6 @@ def test_filter_survives_misbehaving_backend(bad_backend) -> None:
     assert result.solution.status is Status.SOLVER_FAILED and msg in result.solution.message
 
 
-# ------------------------------------------------------ exact slack mode after failure
-
-
-def _qp_solvers() -> list[str]:
-    return [s for s in solvers.available_solvers() if s != "closed_form"]
-
-
-@pytest.mark.filterwarnings("ignore::UserWarning")
-@pytest.mark.parametrize("solver", _qp_solvers())
-def test_exact_mode_relaxes_when_hard_solve_fails(solver) -> None:
-    kw = dict(p=[[1.0], [-1.0]], q=[1.0, -1.0 + 1e-7], soft=[True, True])
-    exact = solve(ICBFProblem(**kw), solver)
-    penalty = solve(ICBFProblem(**kw, slack_mode="penalty"), solver)
-    assert penalty.status is Status.RELAXED
-    assert exact.status is Status.RELAXED, exact.message
-    np.testing.assert_allclose(exact.v, penalty.v, atol=1e-6)
-
-
 # --------------------------------------------------------- iteration limit is not optimal
 
 
