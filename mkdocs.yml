@@ -46,11 +46,14 @@ nav:
   - Design: design.md
   - Results: results.md
   - Findings: findings.md
+  - Deployment (C export): deployment.md
   - Measurements:
       - Benchmark, vehicle: benchmark_vehicle.md
       - Benchmark, quadrotor-pendulum: benchmark_quadrotor_pendulum.md
       - QP solver study: solver_study.md
       - Per-call latency: bench.md
+      - Scale-out (local processes, Ray): scale-out.md
+      - Reliability (statuses, time limits, fuzzing): reliability.md
   - API reference:
       - safefilter: api/safefilter.md
       - safefilter.guards: api/guards.md

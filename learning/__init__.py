@@ -8,9 +8,10 @@ imports torch.
 
 from __future__ import annotations
 
+from typing import Any
+
 from .checkpoints import LearnedRun, load_network, load_run, save_network
 from .data import generate_data, load_dataset
-from .fused_filter import fuse, fused_available
 from .learned_filter import filter_from_modules, filter_from_run, supervised_filter_from_run
 from .losses import barrier_loss, one_step_loss, rk4_torch
 from .networks import BarrierNet, DynamicsNet, PolicyNet
@@ -33,8 +34,6 @@ __all__ = [
     "barrier_loss",
     "filter_from_modules",
     "filter_from_run",
-    "fuse",
-    "fused_available",
     "supervised_filter_from_run",
     "generate_data",
     "get_preset",
@@ -51,4 +50,21 @@ __all__ = [
     "train_barrier",
     "train_dynamics",
     "train_policy",
+    "compile_filter",
+    "export_filter",
 ]
+
+
+def export_filter(filt: Any, out_dir: Any, **options: Any) -> Any:
+    """``learning.export.export_filter``: imported on first use, so that importing
+    ``learning`` does not import casadi."""
+    from .export import export_filter as export
+
+    return export(filt, out_dir, **options)
+
+
+def compile_filter(filt: Any, **options: Any) -> Any:
+    """``learning.export.compile_filter``: imported on first use (casadi)."""
+    from .export import compile_filter as compile_
+
+    return compile_(filt, **options)

@@ -14,11 +14,12 @@ import time
 from pathlib import Path
 
 from safefilter.cli import (
+    add_executor_options,
     add_out_option,
     add_progress_option,
     add_seed_option,
-    add_workers_option,
     command_parser,
+    executor_options,
 )
 from solvers.exceptions import SafeFilterError
 
@@ -46,7 +47,12 @@ def _add_run_options(p: argparse.ArgumentParser, preset_help: str) -> None:
 
 
 def _add_threads_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: the cores available to this process)",
+    )
 
 
 def build_parser(step: str) -> argparse.ArgumentParser:
@@ -57,7 +63,7 @@ def build_parser(step: str) -> argparse.ArgumentParser:
     if step == "datagen":
         _add_run_options(p, "data, training and evaluation settings")
         add_seed_option(p, "seed of every random draw of the run")
-        add_workers_option(p, "data generation")
+        add_executor_options(p, "the data-generation shards")
     else:
         _add_run_options(p, "names the default run folder; the settings come from its run.json")
         _add_threads_option(p)
@@ -83,10 +89,16 @@ def main(argv: list[str] | None = None) -> int:
     step = args[0]
     opts = build_parser(step).parse_args(args[1:])
     out = opts.out if opts.out is not None else Path("runs") / f"{opts.system}-{opts.preset}"
-    import torch
+    if step != "datagen":
+        from solvers.executors import available_cores, limit_threads
 
-    if getattr(opts, "threads", None) is not None:
-        torch.set_num_threads(max(1, opts.threads))
+        # One worker on the cores this process may use (torch's own default counts
+        # the machine's cores, whatever the affinity mask allows).
+        threads = opts.threads if opts.threads is not None else available_cores()
+        limit_threads(max(1, threads))
+        import torch
+
+        torch.set_num_threads(max(1, threads))
     from . import pipeline
     from .checkpoints import read_run_config
 
@@ -95,7 +107,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if step == "datagen":
             paths = pipeline.datagen_step(
-                opts.system, opts.preset, out, opts.seed, opts.workers, progress
+                opts.system,
+                opts.preset,
+                out,
+                opts.seed,
+                progress=progress,
+                executor=executor_options(opts),
             )
             for name, path in paths.items():
                 print(f"{name}: {path}")

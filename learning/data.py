@@ -7,7 +7,10 @@ atomically (``solvers.atomic_io``) under ``DATA_DIR/shards/NAME/``; a rerun
 skips the shards already on disk and the merged file when its metadata match
 and it reads back in full with the recorded array shapes (a truncated or
 corrupt file, shard or merged, is made again).
-How each shard is drawn is ``learning.draws``.
+How each shard is drawn is ``learning.draws``. The shards of every data set still to
+make run as one job on an executor (``solvers.executors``: serial, local processes or
+Ray); each task gets a small spec (system, settings, seed, shard index) and returns
+the arrays, which this process writes.
 
 - **D_F** ``states`` (N, K+1, n), ``inputs`` (N, K, m), ``valid`` (N, K): the true
   system integrated with RK4 (zero-order hold, Δt) under inputs uniform in
@@ -29,7 +32,6 @@ import json
 import math
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -41,6 +43,7 @@ from safefilter.systems.obstacles import Obstacles
 from safefilter.systems.registry import make_system
 from solvers.atomic_io import atomic_savez, atomic_write_json
 from solvers.exceptions import ProblemError
+from solvers.executors import Executor, ExecutorOptions, use_executor
 
 from .draws import (
     expert_trajectories,
@@ -169,8 +172,8 @@ class _Shard:
     seed: int
 
 
-def _make_shard(shard: _Shard) -> str:
-    """Generate and atomically write one shard (runs in a worker process)."""
+def _make_shard(shard: _Shard) -> dict[str, np.ndarray]:
+    """The arrays of one shard (runs in a worker; the parent writes them)."""
     system = system_from_spec(shard.spec, seed=shard.seed)
     settings = DataSettings(**shard.settings)
     rng = rng_for(shard.seed, shard.dataset, shard.index)
@@ -182,8 +185,7 @@ def _make_shard(shard: _Shard) -> str:
         if shard.dataset == "D_h_test" and settings.test_uniform:
             settings = replace(settings, near_obstacle_fraction=0.0, near_input_fraction=0.0)
         arrays = labelled_samples(system, shard.count, settings, rng)
-    atomic_savez(Path(shard.path), **arrays)
-    return shard.path
+    return arrays
 
 
 def _sizes(settings: DataSettings) -> dict[str, tuple[int, int]]:
@@ -223,6 +225,7 @@ def generate_data(
     workers: int = 2,
     progress: bool = True,
     datasets: tuple[str, ...] = DATASETS,
+    executor: Executor | ExecutorOptions | None = None,
 ) -> dict[str, Path]:
     """Generate D_F, D_c, D_h, D_h_test into ``run_dir/data`` (resumable, deterministic).
 
@@ -233,10 +236,16 @@ def generate_data(
     preset : Preset or name
     seed : int
     workers : int
-        Local worker processes (spawned; at most one per shard still to make); 1 runs in
+        Used when ``executor`` is None: local worker processes (spawned); 1 runs in
         this process. The data are the same for every count.
     progress : bool
-        Show a tqdm bar per data set.
+        Show one tqdm bar over the shards of every data set.
+    datasets : tuple of str
+        Which of ``DATASETS`` to make.
+    executor : Executor, ExecutorOptions or None
+        Where the shards run (``solvers.executors``); an Executor is left open. The
+        data are the same on every executor. Each data set's metadata record how many
+        shard attempts were rerun after a worker died (``retries``).
 
     Returns
     -------
@@ -244,14 +253,16 @@ def generate_data(
     """
     preset = get_preset(preset)
     settings = preset.data
-    if workers < 1:
-        raise ProblemError(f"workers must be >= 1, got {workers}")
-    data_dir = Path(run_dir) / "data"
-    spec = system_spec(system)
-    out: dict[str, Path] = {}
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ProblemError(f"workers must be an int >= 1, got {workers!r}")
     for dataset in datasets:
         if dataset not in DATASETS:
             raise ProblemError(f"unknown data set {dataset!r}; expected one of {DATASETS}")
+    data_dir = Path(run_dir) / "data"
+    spec = system_spec(system)
+    out: dict[str, Path] = {}
+    plans: dict[str, tuple[dict[str, Any], list[_Shard]]] = {}
+    for dataset in datasets:
         total, per = _sizes(settings)[dataset]
         meta = {
             "dataset": dataset,
@@ -264,8 +275,7 @@ def generate_data(
             "version": package_version(),
         }
         final = data_dir / f"{dataset}.npz"
-        meta_path = final.with_suffix(".json")
-        old = _read_json(meta_path)
+        old = _read_json(final.with_suffix(".json"))
         if old is not None and _same(old, meta) and _npz_ok(final, old.get("arrays")):
             out[dataset] = final
             continue
@@ -289,9 +299,14 @@ def generate_data(
             )
             for i in range(math.ceil(total / per))
         ]
-        todo = [s for s in shards if not _npz_ok(Path(s.path))]
-        start = time.perf_counter()
-        _run_shards(todo, len(shards), workers, progress, dataset)
+        plans[dataset] = (meta, shards)
+    if not plans:
+        return out
+    start = time.perf_counter()
+    retries = _run_shards(plans, workers, progress, executor)
+    seconds = time.perf_counter() - start
+    for dataset, (meta, shards) in plans.items():
+        final = data_dir / f"{dataset}.npz"
         arrays = _merge(dataset, [Path(s.path) for s in shards])
         if dataset == "D_c" and not bool(np.all(arrays["reached"])):
             warnings.warn(
@@ -301,11 +316,12 @@ def generate_data(
                 stacklevel=2,
             )
         atomic_savez(final, **arrays)
-        meta["generation_seconds"] = time.perf_counter() - start
+        meta["generation_seconds"] = seconds
+        meta["retries"] = retries.get(dataset, 0)
         meta["arrays"] = {k: list(v.shape) for k, v in arrays.items()}
-        atomic_write_json(meta_path, meta)
+        atomic_write_json(final.with_suffix(".json"), meta)
         out[dataset] = final
-    return out
+    return {d: out[d] for d in datasets}
 
 
 _LABELLED_FIELDS = (
@@ -374,30 +390,33 @@ def _npz_ok(path: Path, shapes: dict[str, Any] | None = None) -> bool:
     return {k: list(v.shape) for k, v in arrays.items()} == want
 
 
-def _run_shards(todo: list[_Shard], total: int, workers: int, progress: bool, name: str) -> None:
-    from tqdm.auto import tqdm
-
-    bar = tqdm(
-        total=total,
-        initial=total - len(todo),
-        desc=f"datagen {name}",
-        unit="shard",
-        disable=not progress,
-        leave=False,
-    )
-    try:
-        if workers == 1 or len(todo) <= 1:
-            for shard in todo:
-                _make_shard(shard)
-                bar.update(1)
-            return
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")  # the parent may hold torch threads: never fork
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
-            futures = [pool.submit(_make_shard, s) for s in todo]
-            for fut in as_completed(futures):
-                fut.result()
-                bar.update(1)
-    finally:
-        bar.close()
+def _run_shards(
+    plans: dict[str, tuple[dict[str, Any], list[_Shard]]],
+    workers: int,
+    progress: bool,
+    executor: Executor | ExecutorOptions | None,
+) -> dict[str, int]:
+    """Make and write every shard of ``plans`` not yet on disk, as one job; returns the
+    reruns per data set."""
+    every = [shard for _, shards in plans.values() for shard in shards]
+    todo = [shard for shard in every if not _npz_ok(Path(shard.path))]
+    retries: dict[str, int] = {}
+    if not todo:
+        return retries
+    if executor is None and len(todo) == 1:
+        workers = 1  # one shard: spawning a process would only add its start-up
+    with use_executor(executor, workers) as runner:
+        done = runner.map_unordered(
+            _make_shard,
+            todo,
+            progress=progress,
+            desc="datagen",
+            unit="shard",
+            total=len(every),
+            initial=len(every) - len(todo),
+        )
+        for index, arrays in done:
+            atomic_savez(Path(todo[index].path), **arrays)
+        for index, count in runner.last_retries.items():
+            retries[todo[index].dataset] = retries.get(todo[index].dataset, 0) + count
+    return retries

@@ -214,8 +214,8 @@ def filter_from_run(
     with the input-set and barrier guards; the neural h_θ also with the look-ahead
     guard (``LookaheadGuard``, backup input the centre of U).
     ``compiled="float64"`` or ``"float32"`` returns the same filter with its step in
-    one C call (``learning.fused_filter.fuse``; closed form and the neural h_θ only),
-    else the ``ICBFFilter`` itself.
+    generated C (``learning.export.compile_filter``, docs/deployment.md; closed form and
+    the neural h_θ only; needs casadi and a C compiler), else the ``ICBFFilter`` itself.
     """
     gamma = STRUCTURED_GAMMA if barrier == "structured" else run.gamma
     options = {
@@ -236,9 +236,9 @@ def filter_from_run(
     )
     if compiled is None:
         return filt
-    from .fused_filter import fuse
+    from .export import compile_filter
 
-    return fuse(filt, compiled)
+    return compile_filter(filt, precision=compiled)
 
 
 def supervised_filter_from_run(
@@ -267,7 +267,7 @@ def supervised_filter_from_run(
     policy = GoalSwitchingPolicy.for_system(filt.law.policy, run.system)
     filt.law = TrackingLaw(policy, filt.dynamics, run.gain)
     if compiled is not None:
-        from .fused_filter import fuse
+        from .export import compile_filter
 
-        filt = fuse(filt, compiled)
+        filt = compile_filter(filt, precision=compiled)
     return DeadlockSupervisor(run.system, filt, policy, dt=run.dt, stall=stall, escape=escape)

@@ -18,6 +18,11 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.overrides import (
+    handle_torch_function,
+    has_torch_function_unary,
+    has_torch_function_variadic,
+)
 
 from solvers.exceptions import ProblemError
 
@@ -151,14 +156,31 @@ def soft_knee_saturation(z: torch.Tensor, radius: float, knee: float = 0.0) -> t
     r = float(radius)
     a = float(knee) * r
     norm = torch.sqrt((z * z).sum(-1, keepdim=True) + 1e-12)
+    if a == 0.0:
+        return z * tanh_ratio(norm / r)
     bent = a + (r - a) * torch.tanh((norm - a) / (r - a))
     return z * torch.where(norm > a, bent / norm, torch.ones_like(norm))
 
 
-def _tanh_ball(z: torch.Tensor, radius: torch.Tensor | float) -> torch.Tensor:
-    """``c·tanh(‖z‖/c)·z/‖z‖`` (radius c may be a tensor broadcasting against ‖z‖)."""
+def tanh_ratio(s: torch.Tensor) -> torch.Tensor:
+    """``tanh(s)/s`` elementwise for s > 0 (in (0, 1], decreasing).
+
+    Written as one function, overridable through torch's ``__torch_function__``
+    protocol, so that bound propagation (the verifier's ``Jet``) can bound it as one
+    function: its pieces ``tanh(s)`` and ``1/s`` bounded apart lose everything near 0.
+    """
+    if has_torch_function_unary(s):
+        return handle_torch_function(tanh_ratio, (s,), s)
+    return torch.tanh(s) / s
+
+
+def tanh_ball(z: torch.Tensor, radius: torch.Tensor | float) -> torch.Tensor:
+    """``c·tanh(‖z‖/c)·z/‖z‖`` (radius c may be a tensor broadcasting against ‖z‖);
+    its norm is below c. Overridable like ``tanh_ratio``, so a bound can use that."""
+    if has_torch_function_variadic(z, radius):
+        return handle_torch_function(tanh_ball, (z, radius), z, radius)
     norm = torch.sqrt((z * z).sum(-1, keepdim=True) + 1e-12)
-    return z * (radius * torch.tanh(norm / radius) / norm)
+    return z * tanh_ratio(norm / radius)
 
 
 def priority_saturation(
@@ -179,9 +201,9 @@ def priority_saturation(
     keep = torch.as_tensor(priority, dtype=torch.long, device=z.device)
     rest = torch.as_tensor([i for i in range(m) if i not in priority], dtype=torch.long)
     rest = rest.to(z.device)
-    p = _tanh_ball(z.index_select(-1, keep), a)
+    p = tanh_ball(z.index_select(-1, keep), a)
     b = torch.sqrt(r * r - (p * p).sum(-1, keepdim=True))
-    o = _tanh_ball(z.index_select(-1, rest), b)
+    o = tanh_ball(z.index_select(-1, rest), b)
     return torch.zeros_like(z).index_copy(-1, keep, p).index_copy(-1, rest, o)
 
 

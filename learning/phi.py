@@ -29,6 +29,10 @@ def policy_derivative(
     ``policy`` maps (N, n) to (N, m) row by row (rows do not interact), so the
     JVP of the batch with the tangent ẋ (N, n) is the per-row ``J_i ẋ_i``.
     """
+    if not isinstance(x, torch.Tensor) and callable(getattr(type(x), "jvp", None)):
+        # a bounded tensor of the verifier (verification.bounds.Jet) brings its own
+        # Jacobian-vector product: torch.func cannot trace it
+        return x.jvp(policy, xdot)  # type: ignore[attr-defined]
     value, tangent = torch.func.jvp(policy, (x,), (xdot,))[:2]
     return value, tangent
 

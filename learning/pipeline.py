@@ -30,6 +30,7 @@ from safefilter.systems.registry import make_system
 from safefilter.torch_models import TorchPolicy
 from solvers.atomic_io import atomic_write_json
 from solvers.exceptions import ProblemError
+from solvers.executors import Executor, ExecutorOptions
 
 from .checkpoints import LearnedRun, load_run, read_run_config, write_run_config
 from .data import (
@@ -117,11 +118,18 @@ def datagen_step(
     seed: int = 0,
     workers: int = 2,
     progress: bool = True,
+    executor: Executor | ExecutorOptions | None = None,
 ) -> dict[str, Path]:
-    """Write run.json and data/{D_F,D_c,D_h,D_h_test}.npz (resumable)."""
+    """Write run.json and data/{D_F,D_c,D_h,D_h_test}.npz (resumable).
+
+    The shards run on ``executor`` (``solvers.executors``; None: ``workers`` local
+    processes); the data are the same on every executor.
+    """
     preset = get_preset(preset)
     sys_obj = _init_run(Path(out), system, preset, seed)
-    return generate_data(out, sys_obj, preset, seed, workers=workers, progress=progress)
+    return generate_data(
+        out, sys_obj, preset, seed, workers=workers, progress=progress, executor=executor
+    )
 
 
 def train_step(
@@ -360,17 +368,19 @@ def run_pipeline(
     device: str | None = None,
     progress: bool = True,
     verbose: bool = True,
+    executor: Executor | ExecutorOptions | None = None,
 ) -> dict[str, Any]:
     """datagen → train → closed loop → metrics → figures; returns the metrics dict.
 
     ``out`` defaults to ``runs/SYSTEM-PRESET``. Each step resumes from what is on
-    disk. With ``verbose`` the metrics table is printed.
+    disk. With ``verbose`` the metrics table is printed. The data-generation shards
+    run on ``executor`` (None: ``workers`` local processes).
     """
     preset = get_preset(preset)
     out = Path(out) if out is not None else Path("runs") / f"{system}-{preset.name}"
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    datagen_step(system, preset, out, seed, workers, progress)
+    datagen_step(system, preset, out, seed, workers, progress, executor)
     timings["datagen_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     train_summary = train_step(out, device, progress)

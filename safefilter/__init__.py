@@ -29,6 +29,7 @@ from .oracle import oracle_filter
 from .plugins import FunctionBarrier, check_gradients
 from .protocols import Barrier, BarrierRows, ClassK, Dynamics, IntegralLaw, Policy, System
 from .qp_options import QPOptions
+from .sampled_data import SampledDataMargin
 from .sets import Ball, Box
 from .simulation import Metrics, Trajectory, simulate, trajectory_metrics
 from .systems import (
@@ -73,6 +74,7 @@ __all__ = [
     "QuadrotorPendulum",
     "ProblemError",
     "QPOptions",
+    "SampledDataMargin",
     "SafeFilterError",
     "SimpleTrackingLaw",
     "SolverError",

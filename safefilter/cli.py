@@ -15,17 +15,22 @@ import importlib
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from solvers.executors import ExecutorOptions
 
 __all__ = [
     "COMMANDS",
     "HelpFormatter",
+    "add_executor_options",
     "add_out_option",
     "add_progress_option",
     "add_seed_option",
     "add_workers_option",
     "command_parser",
     "default_workers",
+    "executor_options",
     "main",
     "positive_int",
 ]
@@ -41,6 +46,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "verify": ("safefilter.commands.verify", "sampling-based ICBF verification report"),
     "solvers": ("safefilter.commands.solver_study", "QP solver comparison study"),
     "benchmark": ("safefilter.commands.benchmark", "the paper's Tables 1–2 against baselines"),
+    "export": ("safefilter.commands.export", "the learned filter step of a run as C code"),
 }
 """Subcommand name → (module with ``main(argv)``, one-line description)."""
 
@@ -93,6 +99,64 @@ def add_workers_option(parser: argparse.ArgumentParser, what: str) -> None:
         default=default_workers(),
         help=f"worker processes for {what} (default: %(default)s, the cores available here)",
     )
+
+
+class _WorkersAction(argparse.Action):
+    """Stores ``--workers N`` and notes that it was given (``args.workers_given``)."""
+
+    def __call__(self, parser: Any, namespace: Any, values: Any, option_string: Any = None) -> None:
+        setattr(namespace, self.dest, values)
+        namespace.workers_given = True
+
+
+def add_executor_options(
+    parser: argparse.ArgumentParser, what: str, default: str = "local"
+) -> None:
+    """``--executor {local,ray,serial}``, ``--address ADDR`` and ``--workers N`` for ``what``.
+
+    ``default`` is the executor without ``--executor``; ``executor_options(args)`` turns
+    the arguments into ``solvers.executors.ExecutorOptions``.
+    """
+    from solvers.executors import EXECUTOR_KINDS
+
+    if default not in EXECUTOR_KINDS:
+        raise ValueError(f"default must be one of {EXECUTOR_KINDS}, got {default!r}")
+    parser.add_argument(
+        "--executor",
+        choices=EXECUTOR_KINDS,
+        default=default,
+        help=f"where {what} run: local processes, a Ray cluster, or this process",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="--executor ray: the cluster (HOST:PORT, or auto for the one `ray start` left "
+        "running here); default: a private Ray instance on this machine",
+    )
+    parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=default_workers(),
+        action=_WorkersAction,
+        help=f"tasks of {what} run at once (default: %(default)s, the cores available here; "
+        "with --executor ray, the cluster's CPUs)",
+    )
+    parser.set_defaults(workers_given=False)
+
+
+def executor_options(args: argparse.Namespace) -> ExecutorOptions:
+    """The ``solvers.executors.ExecutorOptions`` of ``add_executor_options``' arguments."""
+    from solvers.executors import ExecutorOptions
+
+    if args.address is not None and args.executor != "ray":
+        raise SystemExit(
+            f"--address is for --executor ray only, got --executor {args.executor}; "
+            "add --executor ray or drop --address"
+        )
+    workers = args.workers
+    if args.executor == "ray" and not args.workers_given:
+        workers = None  # the cluster's CPUs, not this machine's
+    return ExecutorOptions(kind=args.executor, workers=workers, address=args.address)
 
 
 def add_progress_option(parser: argparse.ArgumentParser) -> None:

@@ -12,19 +12,27 @@ and updates the input by the integral law with zero-order hold::
 
 then runs its guards (``safefilter.guards``) on the step. ``mode="closed_form"``
 combines k rows by the soft-min and uses ``v* = max(q,0)/‖p‖² · p``; ``mode="qp"``
-keeps every row and solves the explicit QP with any back-end. The filter never
-returns NaN: a failed solve, a model that returns non-finite values or a
-non-finite state or input yields the documented fallback and says so.
+keeps every row and solves the explicit QP with any back-end, each solve under
+``time_limit`` seconds. A ``SampledDataMargin`` tightens every row to
+``pᵀv ≥ q + δ + γ(h) − γ(h − ε)`` (``safefilter.sampled_data``). The filter never
+returns NaN and never raises on a value: a failed or timed-out solve, a model that
+returns non-finite values or raises an arithmetic error, or a non-finite or
+out-of-domain state or input yields the documented fallback (docs/design.md §2.1),
+flagged in ``FilterResult.flags`` and explained in its message. Shapes are checked
+before any model is called; a wrong shape raises ``ProblemError``.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
+import solvers
 from solvers import ICBFProblem, ICBFSolution, default_solver, get_backend
 from solvers import solve as solve_qp
 from solvers._validate import as_bound_array
@@ -33,6 +41,10 @@ from solvers.exceptions import ProblemError
 
 from .class_k import as_class_k
 from .filter_result import (
+    MODEL_ERROR,
+    NON_FINITE_INPUT,
+    NON_FINITE_OUTPUT,
+    TIME_LIMIT,
     FilterResult,
     closed_form_solution,
     non_finite_input_solution,
@@ -44,11 +56,65 @@ from .icbf import p_q, soft_min
 from .plugins import check_barrier, check_dynamics, check_law
 from .protocols import BarrierRows
 from .qp_options import QPOptions
+from .sampled_data import SampledDataMargin
 
-__all__ = ["ICBFFilter", "FilterResult"]
+__all__ = ["DOMAIN_LIMIT", "DEFAULT_TIME_LIMIT", "ICBFFilter", "FilterResult"]
 
 MODES = ("qp", "closed_form")
 INPUT_UPDATES = ("integral", "paper")
+
+DOMAIN_LIMIT = 1e100
+"""Largest Euclidean norm of x, u or u_nominal the filter passes to a model. Beyond
+it a value is out of every model's domain (a product of three such entries already
+overflows float64) and is treated like NaN: ``ProblemError`` with ``strict``, else
+the ``non-finite-input`` fallback (docs/design.md §2.1)."""
+
+DEFAULT_TIME_LIMIT = float(getattr(solvers, "DEFAULT_TIME_LIMIT", 1.0))
+"""Seconds one QP solve may take (``solvers.DEFAULT_TIME_LIMIT``, ≤ 1 s): past it the
+solve stops and the step uses ``solvers.fallback``'s v, flagged ``time-limit``."""
+
+_MODEL_FAILURES = (ArithmeticError, ValueError)
+"""What a model may raise on a finite, in-domain point (math.cos(inf) inside it, an
+overflow): the step falls back, flagged ``model-error``. Anything else is a bug in
+the model and propagates."""
+
+
+def _solve_takes_time_limit() -> bool:
+    """Whether ``solvers.solve`` accepts ``time_limit=`` (its parameter, or the
+    package's ``DEFAULT_TIME_LIMIT`` that comes with it)."""
+    try:
+        parameters = inspect.signature(solve_qp).parameters
+    except (TypeError, ValueError):
+        return False
+    return "time_limit" in parameters or hasattr(solvers, "DEFAULT_TIME_LIMIT")
+
+
+def _system_dims(dynamics: Any) -> tuple[int | None, int | None]:
+    """(n, m) of a built-in system's bound ``dynamics`` method, else (None, None)."""
+    owner = getattr(dynamics, "__self__", None)
+    n, m = getattr(owner, "state_dim", None), getattr(owner, "input_dim", None)
+    if isinstance(n, int) and isinstance(m, int) and n > 0 and m > 0:
+        return n, m
+    return None, None
+
+
+def _optional_dim(name: str, value: Any) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ProblemError(f"{name} must be an int >= 1 or None, got {value!r}")
+    return int(value)
+
+
+def _out_of_domain(value: np.ndarray) -> str:
+    """'' when ``value`` (1-D) is finite with ``‖value‖₂ ≤ DOMAIN_LIMIT``, else why not."""
+    # math.hypot scales (no overflow) and is NaN or inf for any NaN/inf entry; on the
+    # hot path it costs a fraction of a numpy reduction.
+    if math.hypot(*value.tolist()) <= DOMAIN_LIMIT:
+        return ""
+    if not np.all(np.isfinite(value)):
+        return "is not finite"
+    return f"has a norm beyond {DOMAIN_LIMIT:g} (out of the models' domain)"
 
 
 def _check_gamma(gamma: Any) -> Any:
@@ -131,16 +197,36 @@ class ICBFFilter:
         K > 0 (1/s) of ``filter``'s law ``φ = −K(u − u_nominal)``: with v = 0 the held
         input reaches the nominal exponentially with time constant 1/K.
     strict : bool
-        When True a non-finite x, u or u_nominal raises ``ProblemError``; otherwise
-        the step falls back (the input is held, or reset to the backup) and says so.
+        When True a non-finite or out-of-domain (norm > ``DOMAIN_LIMIT``) x, u or
+        u_nominal, and a model that raises an arithmetic error, raise ``ProblemError``;
+        otherwise the step falls back (the input is held, or reset to the backup),
+        flagged ``non-finite-input`` (``model-error``), and says so.
+    time_limit : float or None
+        Seconds one QP solve may take (finite, > 0); None is ``DEFAULT_TIME_LIMIT``
+        (``solvers.DEFAULT_TIME_LIMIT``, ≤ 1 s), so no call of the filter blocks a
+        control loop for much longer. A solve that reaches it returns
+        ``solvers.fallback``'s v with status ``time-limit``, and the result is
+        flagged ``time-limit``. It overrides a ``time_limit`` in
+        ``QPOptions.solver_options``.
+    sampled_data_margin : SampledDataMargin or None
+        Tightens every row to ``pᵀv ≥ q + δ + γ(h) − γ(h − ε)`` so that h stays ≥ 0
+        over the whole period Δt and not only at the samples
+        (``safefilter.sampled_data``, docs/design.md §2.3); after the closed form's
+        soft-min, the largest δ and ε of the rows.
+    state_dim, input_dim : int or None
+        n and m, checked on every call before any model runs; None: those of a
+        built-in system whose ``dynamics`` method is passed, else fixed by the first
+        call (whose shapes the plug-in checks then verify).
 
     Notes
     -----
-    Fallbacks, never NaN: a non-optimal solve gives ``solvers.fallback``'s v; a model
-    that returns NaN/inf gives v = 0 (``solver-failed``); a non-finite x holds the
-    input, a non-finite u restarts from the backup input (the look-ahead guard's
-    u_b, else the centre of the input set, else 0); each says so in
-    ``result.solution.message``.
+    Fallbacks, never NaN (docs/design.md §2.1): a non-optimal solve gives
+    ``solvers.fallback``'s v; a model that returns NaN/inf or raises an arithmetic
+    error gives v = 0 (``solver-failed``, flag ``model-error``); a non-finite x holds
+    the input, a non-finite u restarts from the backup input (the look-ahead guard's
+    u_b, else the centre of the input set, else 0), flag ``non-finite-input``; an
+    input update that overflows holds the input (``non-finite-output``). Each says
+    so in ``result.solution.message``.
     """
 
     def __init__(
@@ -160,6 +246,10 @@ class ICBFFilter:
         warm_start: bool = True,
         tracking_gain: float = 10.0,
         strict: bool = False,
+        time_limit: float | None = None,
+        sampled_data_margin: SampledDataMargin | None = None,
+        state_dim: int | None = None,
+        input_dim: int | None = None,
     ) -> None:
         if mode not in MODES:
             raise ProblemError(f"mode must be one of {MODES}, got {mode!r}")
@@ -173,6 +263,25 @@ class ICBFFilter:
         gain = float(tracking_gain)
         if not math.isfinite(gain) or gain <= 0:
             raise ProblemError(f"tracking_gain must be a finite positive float (1/s), got {gain}")
+        limit = DEFAULT_TIME_LIMIT if time_limit is None else time_limit
+        try:
+            limit = float(limit)
+        except (TypeError, ValueError) as exc:
+            raise ProblemError(
+                f"time_limit must be a float (seconds) or None, got {time_limit!r}"
+            ) from exc
+        if not math.isfinite(limit) or limit <= 0:
+            raise ProblemError(f"time_limit must be a finite positive float (seconds), got {limit}")
+        if sampled_data_margin is not None and not isinstance(
+            sampled_data_margin, SampledDataMargin
+        ):
+            raise ProblemError(
+                "sampled_data_margin must be a safefilter.SampledDataMargin or None, got "
+                f"{type(sampled_data_margin).__name__}"
+            )
+        dims = _system_dims(dynamics)
+        n_given = _optional_dim("state_dim", state_dim)
+        m_given = _optional_dim("input_dim", input_dim)
         qp = QPOptions() if qp is None else qp
         if not isinstance(qp, QPOptions):
             raise ProblemError(f"qp must be a safefilter.QPOptions, got {type(qp).__name__}")
@@ -205,6 +314,15 @@ class ICBFFilter:
         self.warm_start = bool(warm_start)
         self.tracking_gain = gain
         self.strict = bool(strict)
+        self.time_limit = limit
+        self.sampled_data_margin = sampled_data_margin
+        self._solve_options = dict(qp.solver_options)
+        if _solve_takes_time_limit():
+            self._solve_options["time_limit"] = limit
+        self._state_dim = dims[0] if n_given is None else n_given
+        self._input_dim = dims[1] if m_given is None else m_given
+        self._delta: np.ndarray | None = None  # δ (k,) and ε (k,) of the margin
+        self._offset = np.zeros(0)
         by_name = {g.name: g for g in self.guards}
         self._input_guard: InputSetGuard | None = by_name.get("input_set")
         self._barrier_guard: BarrierGuard | None = by_name.get("barrier")
@@ -261,9 +379,21 @@ class ICBFFilter:
     # ------------------------------------------------------------------ setup
     def _bind(self, x: np.ndarray, u: np.ndarray, law: Any) -> BarrierRows:
         """Check the plug-ins once, at the first point, and fix the shapes."""
-        rows = check_barrier(self.barrier, x, u)
-        f = check_dynamics(self.dynamics, x, u)
-        check_law(law, x, u, f)
+        what = "barrier.rows(x, u)"
+        try:
+            rows = check_barrier(self.barrier, x, u)
+            what = "dynamics(x, u)"
+            f = check_dynamics(self.dynamics, x, u)
+            what = "law(x, u, f)"
+            check_law(law, x, u, f)
+        except ProblemError:
+            raise
+        except Exception as exc:
+            raise ProblemError(
+                f"{what} raised {type(exc).__name__} at the first call, with x of shape "
+                f"{x.shape} and u of shape {u.shape}: {exc}. Check that x is (n,) and u (m,) "
+                "for this model (or pass state_dim=, input_dim= to ICBFFilter)"
+            ) from exc
         n, m, k = x.size, u.size, rows.h.shape[0]
         if self._backup is not None and self._backup.shape != (m,):
             raise ProblemError(
@@ -304,22 +434,31 @@ class ICBFFilter:
             tuple(lo_fin.tolist()),
             tuple(hi_fin.tolist()),
         )
+        if self.sampled_data_margin is not None:
+            self._delta, self._offset = self.sampled_data_margin.margins(self.dt, k, n, m)
         self._n, self._m, self._k = n, m, k
         return rows
 
     def reset(self, u0: Any = None) -> None:
         """Start a new episode: forget the guards' warm-start fractions and the held
         input. ``u0`` (m,) is the input ``filter`` starts from; None: its first
-        ``u_nominal``, moved into the input set."""
+        ``u_nominal``, moved into the input set. Also clears the QP back-ends' warm
+        starts (``solvers.reset_solver_state``)."""
         self._hints = {}
+        reset_solvers = getattr(solvers, "reset_solver_state", None)
+        if callable(reset_solvers):
+            reset_solvers()
         if u0 is None:
             self._applied = None
             return
         u0 = np.asarray(u0, dtype=float).reshape(-1)
-        if not np.all(np.isfinite(u0)):
-            raise ProblemError(f"u0 must be a finite (m,) array, got {u0}")
-        if self._m is not None and u0.shape != (self._m,):
-            raise ProblemError(f"u0 must have shape ({self._m},), got {u0.shape}")
+        m = self._m if self._m is not None else self._input_dim
+        if m is not None and u0.shape != (m,):
+            raise ProblemError(f"u0 must have shape ({m},), got {u0.shape}")
+        if _out_of_domain(u0):
+            raise ProblemError(
+                f"u0 must be a finite (m,) array of norm <= {DOMAIN_LIMIT:g}, got {u0}"
+            )
         self._applied = u0
 
     # ------------------------------------------------------------------- calls
@@ -329,26 +468,31 @@ class ICBFFilter:
         The filter holds the applied input u; this call advances it by one step of
         ``u̇ = −K(u − u_nominal) + v*`` (K = ``tracking_gain``) with the guards, and
         returns it: apply it for the next Δt. A non-finite ``u_nominal`` is not
-        tracked (φ = 0 for this step, the message says so).
+        tracked (φ = 0 for this step), and the result is flagged ``non-finite-input``;
+        so is one of norm beyond ``DOMAIN_LIMIT``.
         """
         u_nominal = np.asarray(u_nominal, dtype=float)
-        if self._m is not None and u_nominal.shape != (self._m,):
-            raise ProblemError(f"u_nominal must have shape ({self._m},), got {u_nominal.shape}")
-        finite = bool(np.all(np.isfinite(u_nominal)))
-        if not finite and self.strict:
-            raise ProblemError(f"u_nominal is not finite: {u_nominal}")
-        if self._applied is None:
-            if not finite:
+        m = self._m if self._m is not None else self._input_dim
+        if u_nominal.ndim != 1 or (m is not None and u_nominal.shape != (m,)):
+            expected = f"({m},)" if m is not None else "(m,)"
+            raise ProblemError(f"u_nominal must have shape {expected}, got {u_nominal.shape}")
+        why = _out_of_domain(u_nominal)
+        if why and self.strict:
+            raise ProblemError(f"u_nominal {why}: {u_nominal}")
+        held = self._applied
+        if held is None:
+            if why:
                 start = self._backup if self._backup is not None else np.zeros(u_nominal.shape)
             else:
-                start = u_nominal.reshape(-1)
-            self._applied = start if self.input_set is None else self.input_set.project(start)
-        held = self._applied
-        self._nominal_law.nominal = u_nominal if finite else held
+                start = u_nominal
+            held = start if self.input_set is None else self.input_set.project(start)
+        self._nominal_law.nominal = held if why else u_nominal
         u_next, result = self._step(x, held, self._nominal_law)
-        if not finite and result.solution.message == "":
-            result = with_message(result, "u_nominal is not finite; it is not tracked this step")
-        self._applied = u_next
+        if why:
+            result = with_message(
+                result, f"u_nominal {why}; it is not tracked this step", NON_FINITE_INPUT
+            )
+        self._applied = u_next  # only once the step has passed its checks
         return u_next.copy(), result
 
     def step(self, x: Any, u: Any) -> tuple[np.ndarray, FilterResult]:
@@ -362,16 +506,27 @@ class ICBFFilter:
 
     __call__ = step
 
+    def step_batch(self, X: Any, U: Any) -> Any:
+        """N steps at the rows of X (N, n) and U (N, m) (``safefilter.batch.step_batch``):
+        every row from the current warm-start fractions, which are kept."""
+        from .batch import step_batch
+
+        return step_batch(self, X, U)
+
     def _inputs(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
-        x = np.asarray(x, dtype=float)
-        u = np.asarray(u, dtype=float)
-        if self._m is None:
-            if x.ndim != 1 or u.ndim != 1:
-                raise ProblemError(f"x and u must be 1-D, got shapes {x.shape}, {u.shape}")
-        elif x.shape != (self._n,) or u.shape != (self._m,):
-            raise ProblemError(
-                f"x must have shape ({self._n},) and u ({self._m},), got {x.shape}, {u.shape}"
-            )
+        """x (n,) and u (m,) as float arrays; ``ProblemError`` on any other shape,
+        before a model sees them."""
+        try:
+            x = np.asarray(x, dtype=float)
+            u = np.asarray(u, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ProblemError(f"x and u must be arrays of floats: {exc}") from exc
+        n = self._n if self._m is not None else self._state_dim
+        m = self._m if self._m is not None else self._input_dim
+        for name, value, size in (("x", x, n), ("u", u, m)):
+            if value.ndim != 1 or value.size == 0 or (size is not None and value.size != size):
+                expected = f"({size},)" if size is not None else "a non-empty 1-D shape"
+                raise ProblemError(f"{name} must have shape {expected}, got {value.shape}")
         return x, u
 
     def _step(self, x: Any, u: Any, law: Any) -> tuple[np.ndarray, FilterResult]:
@@ -381,34 +536,87 @@ class ICBFFilter:
         if bad is not None:
             return self._input_fallback(bad, x, u, start)
         if self.input_update == "paper":
-            u = np.asarray(law.policy(x), dtype=float)
+            try:
+                policy_u = np.asarray(law.policy(x), dtype=float)
+            except _MODEL_FAILURES as exc:
+                return self._model_failure("law.policy(x)", exc, x, u, start)
+            if policy_u.shape != u.shape or _out_of_domain(policy_u):
+                return self._model_failure("law.policy(x)", None, x, u, start)
+            u = policy_u
         if self._m is None:
-            rows = self._bind(x, u, law)
+            try:
+                rows = self._bind(x, u, law)
+            except ProblemError as exc:
+                cause = exc.__cause__
+                known = self._state_dim is not None and self._input_dim is not None
+                if known and isinstance(cause, _MODEL_FAILURES):
+                    return self._model_failure("a model", cause, x, u, start)
+                raise
+            f = np.asarray(self.dynamics(x, u), dtype=float)
+            phi = np.asarray(law(x, u, f), dtype=float)
         else:
-            rows = self.barrier.rows(x, u)
-        f = self.dynamics(x, u)
-        phi = law(x, u, f)
+            what = "barrier.rows(x, u)"
+            try:
+                rows = self.barrier.rows(x, u)
+                what = "dynamics(x, u)"
+                f = np.asarray(self.dynamics(x, u), dtype=float)
+                what = "law(x, u, f)"
+                phi = np.asarray(law(x, u, f), dtype=float)
+            except _MODEL_FAILURES as exc:
+                return self._model_failure(what, exc, x, u, start)
         if self.mode == "closed_form":
             rows = soft_min(rows, self.beta)
         p, q = p_q(rows, f, phi, self.gamma)
-        # One reduction catches NaN/inf anywhere in p, q or φ (inf·0 is NaN too).
-        if not math.isfinite(float(q @ q + p.ravel() @ p.ravel() + phi @ phi)):
+        if self._delta is not None:
+            q = self._tightened(q, rows.h)
+        flags: tuple[str, ...] = ()
+        # One sum of squares catches NaN/inf anywhere in p, q or φ (inf·0 is NaN too),
+        # and values whose squares overflow; Python floats give inf without a warning.
+        size = sum(t * t for t in (*q.tolist(), *p.ravel().tolist(), *phi.tolist()))
+        if not math.isfinite(size):
             sol = self._non_finite(p.shape[0])
             phi = np.where(np.isfinite(phi), phi, 0.0)
+            flags = (MODEL_ERROR,)
         elif self.mode == "closed_form":
             sol = self._closed_form(p[0], float(q[0]))
         else:
             sol = self._solve(p, q, u, phi)
+            if str(sol.status) == TIME_LIMIT:
+                flags = (TIME_LIMIT,)
+                if not sol.message:
+                    sol = replace(
+                        sol,
+                        message=f"the solve reached time_limit = {self.time_limit:g} s; "
+                        "fallback v used",
+                    )
         v = sol.v
-        if self.input_update == "paper":
-            u_next = u + self.dt * v
-        else:
-            u_next = u + self.dt * (phi + v)
-        if not math.isfinite(float(u_next.sum())):
+        u_next = u + self.dt * v if self.input_update == "paper" else u + self.dt * (phi + v)
+        overflow = bool(_out_of_domain(u_next))
+        if overflow:
             u_next = u.copy()
         u_next, guarded = self._run_guards(x, u, u_next, rows.h)
+        if not overflow and _out_of_domain(u_next):
+            u_next, overflow = u.copy(), True
         elapsed = time.perf_counter() - start
-        return u_next, FilterResult(u_next, v, rows.h, p, q, phi, sol, elapsed, guarded)
+        result = FilterResult(u_next, v, rows.h, p, q, phi, sol, elapsed, guarded, flags)
+        if overflow:
+            result = with_message(
+                result, "the input update is not finite; the input is held", NON_FINITE_OUTPUT
+            )
+        return u_next, result
+
+    def _tightened(self, q: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """``q + δ + γ(h) − γ(h − ε)`` (``safefilter.sampled_data``); after the soft-min
+        (one row for k) the largest δ and ε."""
+        assert self._delta is not None  # set in _bind with the margin
+        delta, offset = self._delta, self._offset
+        if q.shape != delta.shape:
+            delta, offset = delta.max(keepdims=True), offset.max(keepdims=True)
+        with np.errstate(over="ignore", invalid="ignore"):
+            shift = np.asarray(self.gamma(h), dtype=float) - np.asarray(
+                self.gamma(h - offset), dtype=float
+            )
+        return q + delta + shift
 
     def _solve(self, p: np.ndarray, q: np.ndarray, u: np.ndarray, phi: np.ndarray) -> ICBFSolution:
         lower, upper = self._v_lb, self._v_ub
@@ -427,7 +635,7 @@ class ICBFFilter:
             bounded=self._bounded,
             structure=self._structure,
         )
-        return solve_qp(prob, self.solver, **self.qp.solver_options)
+        return solve_qp(prob, self.solver, **self._solve_options)
 
     def _run_guards(
         self, x: np.ndarray, u: np.ndarray, u_next: np.ndarray, h_now: np.ndarray
@@ -459,20 +667,25 @@ class ICBFFilter:
         return u_next, guarded
 
     # --------------------------------------------------------------- fallbacks
-    def _non_finite_argument(self, x: np.ndarray, u: np.ndarray) -> str | None:
-        """'x' or 'u' when that argument holds NaN/inf (raises when ``strict``)."""
-        for name, value in (("x", x), ("u", u)):
-            if not np.all(np.isfinite(value)):
+    def _non_finite_argument(self, x: np.ndarray, u: np.ndarray) -> tuple[str, str] | None:
+        """(name, why) of the first of u, x that holds NaN/inf or has a norm beyond
+        ``DOMAIN_LIMIT``; None when both are fine. Raises ``ProblemError`` when
+        ``strict``."""
+        bad = None
+        for name, value in (("u", u), ("x", x)):  # a bad u decides the fallback
+            why = _out_of_domain(value)
+            if why:
                 if self.strict:
-                    raise ProblemError(f"{name} is not finite: {value}")
-                return name
-        return None
+                    raise ProblemError(f"{name} {why}: {value}")
+                bad = bad or (name, why)
+        return bad
 
     def _input_fallback(
-        self, name: str, x: np.ndarray, u: np.ndarray, start: float
+        self, bad: tuple[str, str], x: np.ndarray, u: np.ndarray, start: float
     ) -> tuple[np.ndarray, FilterResult]:
-        """A step whose state or input is NaN/inf: hold a finite u, else restart from
-        the backup input (else 0)."""
+        """A step whose state or input is NaN/inf or out of domain: hold u when it is
+        fine, else restart from the backup input (else 0)."""
+        name, why = bad
         m = u.size
         if name == "x":
             u_next, action = u.copy(), "the input is held"
@@ -480,13 +693,44 @@ class ICBFFilter:
             u_next, action = self._backup.copy(), "the input restarts from the backup input"
         else:
             u_next, action = np.zeros(m), "the input restarts from 0"
-        sol = non_finite_input_solution(name, m, action)
+        sol = non_finite_input_solution(name, m, action, why)
+        return u_next, self._blank_result(u_next, sol, start, NON_FINITE_INPUT)
+
+    def _model_failure(
+        self, what: str, exc: BaseException | None, x: np.ndarray, u: np.ndarray, start: float
+    ) -> tuple[np.ndarray, FilterResult]:
+        """A model raised an arithmetic error (or the paper mode's policy returned an
+        unusable input): hold u (else restart from the backup, else 0), v = 0."""
+        detail = (
+            "returned a non-finite or mis-shaped input"
+            if exc is None
+            else (f"raised {type(exc).__name__}: {exc}")
+        )
+        if self.strict:
+            raise ProblemError(f"{what} {detail} at x = {x}, u = {u}") from exc
+        m = self._m if self._m is not None else u.size
+        if u.shape == (m,):
+            u_next, action = u.copy(), "the input is held"
+        elif self._backup is not None and self._backup.shape == (m,):
+            u_next, action = self._backup.copy(), "the input restarts from the backup input"
+        else:
+            u_next, action = np.zeros(m), "the input restarts from 0"
+        sol = replace(
+            non_finite_solution(np.zeros(m), np.zeros(0), np.zeros(m, dtype=bool)),
+            message=f"{what} {detail}; v = 0 and {action}",
+        )
+        return u_next, self._blank_result(u_next, sol, start, MODEL_ERROR)
+
+    def _blank_result(
+        self, u_next: np.ndarray, sol: ICBFSolution, start: float, flag: str
+    ) -> FilterResult:
+        """The record of a step that evaluated no barrier: h, p, q are NaN."""
+        m = u_next.size
         nan = np.full(1, np.nan)
-        result = FilterResult(
+        return FilterResult(
             u_next, sol.v, nan, np.full((1, m), np.nan), nan, np.zeros(m), sol,
-            time.perf_counter() - start, False,
+            time.perf_counter() - start, False, (flag,),
         )  # fmt: skip
-        return u_next, result
 
     def _closed_form(self, p: np.ndarray, q: float) -> ICBFSolution:
         t0 = time.perf_counter()

@@ -9,9 +9,14 @@ import numpy as np
 from solvers import ICBFSolution, Status
 
 __all__ = [
+    "FLAGS",
     "FilterResult",
     "INFEASIBLE_MESSAGE",
+    "MODEL_ERROR",
+    "NON_FINITE_INPUT",
     "NON_FINITE_MESSAGE",
+    "NON_FINITE_OUTPUT",
+    "TIME_LIMIT",
     "closed_form_solution",
     "non_finite_input_solution",
     "non_finite_solution",
@@ -27,7 +32,10 @@ class FilterResult:
     barrier rows at (x, u) (≥ 0 safe); ``p`` (k', m) and ``q`` (k',) the QP rows
     (k' = 1 after the soft-min); ``phi`` (m,); ``solution`` the solver's record;
     ``compute_time`` seconds for the whole step; ``guarded`` True when a guard
-    (``safefilter.guards``) changed the step.
+    (``safefilter.guards``) changed the step; ``flags`` the fallbacks this step took
+    (``FLAGS``; empty on a normal step), each explained in ``solution.message``.
+    After a ``non-finite-input`` fallback no model was evaluated: ``h``, ``p`` and
+    ``q`` are NaN, ``u_next`` and ``v`` are finite.
     """
 
     u_next: np.ndarray
@@ -39,6 +47,7 @@ class FilterResult:
     solution: ICBFSolution
     compute_time: float
     guarded: bool = False
+    flags: tuple[str, ...] = ()
 
     @property
     def status(self) -> Status:
@@ -50,6 +59,17 @@ class FilterResult:
         """True when v is the fallback, not the QP's solution."""
         return self.solution.fallback
 
+
+NON_FINITE_INPUT = "non-finite-input"
+"""Flag: x, u or u_nominal held NaN/inf or an entry beyond ``DOMAIN_LIMIT``."""
+MODEL_ERROR = "model-error"
+"""Flag: F, h, φ or a gradient returned NaN/inf, or raised an arithmetic error."""
+TIME_LIMIT = "time-limit"
+"""Flag: the solve hit the filter's ``time_limit``; v is ``solvers.fallback``'s."""
+NON_FINITE_OUTPUT = "non-finite-output"
+"""Flag: the input update overflowed; the input is held."""
+FLAGS = (NON_FINITE_INPUT, MODEL_ERROR, TIME_LIMIT, NON_FINITE_OUTPUT)
+"""Every flag a ``FilterResult`` may carry (docs/design.md §2.1)."""
 
 INFEASIBLE_MESSAGE = "‖p‖ ≈ 0 and q > 0: no v satisfies the row; fallback v = 0"
 NON_FINITE_MESSAGE = "model returned non-finite h, F, φ or gradients; v = 0"
@@ -82,14 +102,21 @@ def non_finite_solution(v: np.ndarray, slack: np.ndarray, bound_active: np.ndarr
     )
 
 
-def non_finite_input_solution(name: str, m: int, action: str) -> ICBFSolution:
-    """The record of a step whose ``name`` (x, u or u_nominal) was NaN/inf."""
+def non_finite_input_solution(
+    name: str, m: int, action: str, why: str = "is not finite"
+) -> ICBFSolution:
+    """The record of a step whose ``name`` (x, u or u_nominal) was NaN/inf or out of
+    the models' domain (``why`` says which)."""
     return ICBFSolution(
         np.zeros(m), np.zeros(0), Status.SOLVER_FAILED, (), "none", 0.0,
-        np.zeros(m, dtype=bool), f"{name} is not finite; {action}",
+        np.zeros(m, dtype=bool), f"{name} {why}; {action}",
     )  # fmt: skip
 
 
-def with_message(result: FilterResult, message: str) -> FilterResult:
-    """``result`` with ``message`` as its solution's message."""
-    return replace(result, solution=replace(result.solution, message=message))
+def with_message(result: FilterResult, message: str, flag: str | None = None) -> FilterResult:
+    """``result`` with ``message`` as its solution's message (appended to one it has
+    already), and ``flag`` added to its flags."""
+    old = result.solution.message
+    text = message if not old or old == message else f"{old}; {message}"
+    flags = result.flags if flag is None or flag in result.flags else (*result.flags, flag)
+    return replace(result, solution=replace(result.solution, message=text), flags=flags)

@@ -81,10 +81,24 @@ class GuardStep:
         return point
 
 
+MODEL_FAILURES = (ArithmeticError, ValueError)
+"""What a model may raise at an extreme point; a guard counts such a point as failing."""
+
+
+def evaluate(fn: Callable[..., Any], *args: np.ndarray) -> np.ndarray | None:
+    """``fn(*args)`` as a float array, or None when it raises an arithmetic error or
+    holds NaN/inf (a point a guard must not accept)."""
+    try:
+        out = np.asarray(fn(*args), dtype=float)
+    except MODEL_FAILURES:
+        return None
+    return out if bool(np.all(np.isfinite(out))) else None
+
+
 def passes(values: Values, x: np.ndarray, u: np.ndarray, threshold: float) -> bool:
     """Every barrier value at (x, u) is finite and ≥ ``threshold``."""
-    h = np.asarray(values(x, u), dtype=float)
-    return bool(np.all(np.isfinite(h))) and float(np.min(h)) >= threshold
+    h = evaluate(values, x, u)
+    return h is not None and float(np.min(h)) >= threshold
 
 
 def last_passing(
@@ -157,14 +171,22 @@ class InputSetGuard:
     def _ball(self, u: np.ndarray, u_next: np.ndarray) -> tuple[np.ndarray, bool]:
         c, r = self.input_set.center, self.input_set.radius
         d = u_next - c
-        if float(d @ d) <= r * r:
+        d_max = float(np.max(np.abs(d)))
+        if d_max <= r and float(d @ d) <= r * r:
             return u_next, False
+        # Lengths are taken after dividing by the largest entry, so a step of any
+        # finite size neither overflows (inf/inf) nor underflows r away.
         e, step = u - c, u_next - u
-        a, b, cc = float(step @ step), 2.0 * float(e @ step), float(e @ e) - r * r
-        if cc >= 0.0 or a == 0.0:  # u itself is on or outside ∂U: project radially
-            return c + d * (r / math.sqrt(float(d @ d))), True
-        s = (-b + math.sqrt(b * b - 4.0 * a * cc)) / (2.0 * a)
-        return u + min(max(s, 0.0), 1.0) * step, True
+        step_max = float(np.max(np.abs(step)))
+        inside = float(np.max(np.abs(e))) < r and float(e @ e) < r * r
+        if not inside or step_max == 0.0:  # u itself is on or outside ∂U: project radially
+            unit_d = d / d_max
+            return c + unit_d * (r / math.sqrt(float(unit_d @ unit_d))), True
+        unit = step / step_max
+        unit = unit / math.sqrt(float(unit @ unit))
+        b, cc = float(e @ unit), float(e @ e) - r * r  # |e + t·unit| = r at t ≥ 0
+        t = -b + math.sqrt(max(b * b - cc, 0.0))
+        return u + t * unit, True
 
     def _box(self, u: np.ndarray, u_next: np.ndarray) -> tuple[np.ndarray, bool]:
         lo, hi = self.input_set.lo, self.input_set.hi
@@ -283,23 +305,28 @@ class LookaheadGuard:
         mu = self.margin
         tau: list[float] = []  # τ, evaluated only when a value falls below μ (τ ≤ μ)
 
-        def above(value: Any) -> bool:
-            """All finite and ≥ τ; a value ≥ μ passes without τ."""
-            h = np.asarray(value, dtype=float)
-            if not np.all(np.isfinite(h)):
+        def above(h: np.ndarray | None) -> bool:
+            """All finite (not None) and ≥ τ; a value ≥ μ passes without τ."""
+            if h is None:
                 return False
             lowest = float(np.min(h))
             if lowest >= mu:
                 return True
             if not tau:
-                tau.append(min(mu, max(0.0, float(np.min(values(x, backup))))))
+                at_backup = evaluate(values, x, backup)
+                floor = 0.0 if at_backup is None else float(np.min(at_backup))
+                tau.append(min(mu, max(0.0, floor)))
             return lowest >= tau[0]
 
         def predicted_safe(candidate: np.ndarray) -> bool:
-            x_next = x + dt * np.asarray(dyn(x, candidate), dtype=float)
-            if not above(values(x_next, candidate)):
+            f = evaluate(dyn, x, candidate)
+            if f is None:
                 return False
-            return candidate is backup or above(values(x_next, backup))
+            x_next = x + dt * f
+            h = evaluate(values, x_next, candidate)
+            if h is None or not above(h):
+                return False
+            return candidate is backup or above(evaluate(values, x_next, backup))
 
         # u_next has passed the barrier guard's test at x already: only x⁺ is new
         if predicted_safe(u_next):

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+from .certify import certify
 from .closed_form import closed_form, closed_form_slack
 from .exceptions import (
     InfeasibleError,
@@ -21,16 +22,19 @@ from .fallback import fallback_v, hard_feasible
 from .problem import ICBFProblem, QPMatrices
 from .registry import (
     DEFAULT_SOLVER,
+    DEFAULT_TIME_LIMIT,
     available_solvers,
     default_solver,
     get_backend,
     register,
+    reset_solver_state,
     solve,
 )
 from .solution import ICBFSolution, Status
 
 __all__ = [
     "DEFAULT_SOLVER",
+    "DEFAULT_TIME_LIMIT",
     "ICBFProblem",
     "ICBFSolution",
     "InfeasibleError",
@@ -42,6 +46,7 @@ __all__ = [
     "SolverNotFoundError",
     "Status",
     "available_solvers",
+    "certify",
     "closed_form",
     "closed_form_slack",
     "default_solver",
@@ -49,5 +54,6 @@ __all__ = [
     "get_backend",
     "hard_feasible",
     "register",
+    "reset_solver_state",
     "solve",
 ]

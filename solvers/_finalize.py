@@ -1,26 +1,35 @@
 """Turn a back-end's raw answer into an ICBFSolution with an honest status.
 
-This runs on every filter step, so it works on Python floats for the tiny
-row counts of a filter (a handful of numpy calls cost more than the loop).
+Every back-end's raw answer passes through ``finalize``, so the honesty rule
+(``solvers.certify``, docs/reliability.md) is applied here, once, for all of
+them. This runs on every filter step, so the feasibility pass works on Python
+floats for the tiny row counts of a filter (a handful of numpy calls cost more
+than the loop).
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 
+from .certify import stationarity_residual
 from .closed_form import P_NORM_EPS
 from .fallback import NULL_ROW_Q_TOL, fallback_v, hard_feasible
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
+from .tolerances import ACTIVE_TOL, FEASIBILITY_TOL, OPTIMALITY_TOL, SLACK_TOL
 
-FEASIBILITY_TOL = 1e-6
-"""Violation of a hard row (scaled by 1 + |q_i|) above which a returned point is rejected."""
-ACTIVE_TOL = 1e-6
-"""Residual (scaled by 1 + |q_i|) under which a row or bound counts as active."""
-SLACK_TOL = 1e-9
-"""Slack above which a solve counts as relaxed."""
+__all__ = ["ACTIVE_TOL", "FEASIBILITY_TOL", "OPTIMALITY_TOL", "SLACK_TOL", "finalize"]
+
+_CERTIFIED: weakref.WeakSet[ICBFSolution] = weakref.WeakSet()
+"""Solutions built here (already held to the honesty rule): ``solve`` need not check again."""
+
+
+def certified(sol: ICBFSolution) -> bool:
+    """True when ``sol`` was built by ``finalize`` (its status already obeys the rule)."""
+    return sol in _CERTIFIED
 
 
 def finalize(
@@ -33,11 +42,29 @@ def finalize(
 ) -> ICBFSolution:
     """Check a raw decision vector ``w`` (or None on failure) and build the solution.
 
-    A point is accepted when, after clipping v into the box, every hard row
-    holds to FEASIBILITY_TOL; its slack is then recomputed as the minimal
-    one-signed slack ``max(q_i − p_iᵀv, 0)`` on soft rows (exact for the
+    The honesty rule (``solvers.certify``): a point is accepted when it lies
+    in the box to ``FEASIBILITY_TOL · (1 + |bound|)`` (it is then clipped into
+    it), every hard row holds to ``FEASIBILITY_TOL · (1 + |q_i|)``, and its KKT
+    stationarity residual is at most ``OPTIMALITY_TOL``; its slack is the
+    minimal one-signed slack ``max(q_i − p_iᵀv, 0)`` on soft rows (exact for the
     optimal v). Otherwise the fallback v (``solvers.fallback``) is returned
-    with status infeasible, solver-failed or fallback.
+    with status ``infeasible`` (no v satisfies the hard rows and bounds),
+    ``fallback`` (the point violates a hard row or bound) or ``solver-failed``
+    (no point, or a feasible point that is not optimal), the reason in the
+    message.
+
+    Parameters
+    ----------
+    problem : ICBFProblem
+    w : array (n_vars,) or None
+        The back-end's decision vector ``(v, s)``, or None when it found none.
+    solver : str
+        Back-end name, recorded in the solution.
+    solve_time : float
+        Seconds spent in the back-end.
+    iterations : int or None
+    message : str
+        The back-end's own account of a failure ('' when it claims success).
     """
     m = problem.m
     if w is not None:
@@ -51,7 +78,16 @@ def finalize(
     p = problem.p
     v = w[:m].copy()  # never a view into a solver-owned buffer
     if problem.has_bounds:
-        v = np.minimum(np.maximum(v, problem.lower), problem.upper)
+        lo, hi = problem.lower, problem.upper
+        with np.errstate(invalid="ignore"):
+            out = max(
+                float(np.max(np.where(v < lo, (lo - v) / (1.0 + np.abs(lo)), 0.0))),
+                float(np.max(np.where(v > hi, (v - hi) / (1.0 + np.abs(hi)), 0.0))),
+            )
+        if out > FEASIBILITY_TOL:
+            message = message or f"returned point violates a bound by {out:.3g} (scaled)"
+            return _fallback(problem, Status.FALLBACK, solver, solve_time, iterations, message)
+        v = np.minimum(np.maximum(v, lo), hi)
     residual = (p @ v - problem.q).tolist()
     q_list = problem.q.tolist()
     pp_list = np.einsum("ij,ij->i", p, p).tolist()
@@ -88,6 +124,11 @@ def finalize(
             return _fallback(problem, Status.INFEASIBLE, solver, solve_time, iterations, message)
         message = message or f"returned point violates a hard row by {worst:.3g} (scaled)"
         return _fallback(problem, Status.FALLBACK, solver, solve_time, iterations, message)
+    kkt = stationarity_residual(problem, v)
+    if not kkt <= OPTIMALITY_TOL:
+        why = f"returned point is not optimal: KKT residual {kkt:.3g} > {OPTIMALITY_TOL:g}"
+        message = f"{message}; {why}" if message else why
+        return _fallback(problem, Status.SOLVER_FAILED, solver, solve_time, iterations, message)
     bound_active = _bound_active(problem, v)
     if relaxed:
         status = Status.RELAXED
@@ -95,7 +136,7 @@ def finalize(
         status = Status.BOUND_ACTIVE
     else:
         status = Status.SOLVED
-    return ICBFSolution(
+    sol = ICBFSolution(
         v,
         np.array(slack),
         status,
@@ -106,6 +147,8 @@ def finalize(
         message,
         iterations,
     )
+    _CERTIFIED.add(sol)
+    return sol
 
 
 def _bound_active(problem: ICBFProblem, v: np.ndarray) -> np.ndarray:
@@ -130,7 +173,7 @@ def _fallback(
     message: str,
 ) -> ICBFSolution:
     v = fallback_v(problem)
-    return ICBFSolution(
+    sol = ICBFSolution(
         v=v,
         slack=problem.minimal_slack(v),
         status=status,
@@ -141,3 +184,5 @@ def _fallback(
         message=message or f"{status.value}: fallback v used",
         iterations=iterations,
     )
+    _CERTIFIED.add(sol)
+    return sol

@@ -47,3 +47,17 @@ def as_bound_array(name: str, value: Any, m: int, fill: float) -> np.ndarray:
         ok, bad = ("-inf", "+inf") if fill < 0 else ("+inf", "-inf")
         raise ProblemError(f"{name} may hold {ok} (no bound) but not {bad}, got {arr!r}")
     return arr
+
+
+def as_positive_float(name: str, value: Any, unit: str = "") -> float:
+    """Return ``value`` as a finite float > 0 or raise ProblemError naming ``name``."""
+    what = f"a finite positive float ({unit})" if unit else "a finite positive float"
+    if isinstance(value, bool):
+        raise ProblemError(f"{name} must be {what}, got {value!r}")
+    try:
+        x = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ProblemError(f"{name} must be {what}, got {value!r}") from exc
+    if not np.isfinite(x) or x <= 0:
+        raise ProblemError(f"{name} must be {what}, got {value!r}")
+    return x

@@ -17,6 +17,7 @@ import numpy as np
 
 from .closed_form import P_NORM_EPS
 from .problem import ICBFProblem
+from .tolerances import INFEASIBILITY_MARGIN
 
 __all__ = ["fallback_v", "hard_feasible", "null_rows", "NULL_ROW_Q_TOL"]
 
@@ -55,9 +56,20 @@ def fallback_v(problem: ICBFProblem) -> np.ndarray:
 
 
 def hard_feasible(problem: ICBFProblem) -> bool:
-    """Whether some v satisfies every hard row and the box (an LP feasibility test).
+    """Whether some v satisfies every hard row and the box exactly (up to LP round-off).
 
-    Used only on the failure path, to tell ``infeasible`` from ``solver-failed``.
+    Solves the margin LP (docs/reliability.md)::
+
+        t* = max_{v, t ≤ 1} t   s.t.  p_iᵀv − (1 + |q_i|) t ≥ q_i  (hard rows),
+                                      lower ≤ v ≤ upper
+
+    and calls the problem feasible when ``t* ≥ −INFEASIBILITY_MARGIN``. A row
+    with ``‖p_i‖² ≤ P_NORM_EPS`` counts as ``p_i = 0``: infeasible when
+    ``q_i > NULL_ROW_Q_TOL·(1 + |q_i|)`` (the closed form's convention), else
+    satisfied. This decides ``infeasible`` versus ``solver-failed`` and when
+    the exact slack mode relaxes; a *returned point* is judged by the looser
+    ``FEASIBILITY_TOL`` (``solvers.certify``), so a point within tolerance of a
+    problem that is infeasible by less than that is still accepted as solved.
     """
     if problem.bounds_empty:
         return False
@@ -67,17 +79,41 @@ def hard_feasible(problem: ICBFProblem) -> bool:
     p, q = problem.p[hard], problem.q[hard]
     if np.any(null_rows(p, q)):
         return False  # a null row with q > 0 (the closed form's convention)
+    live = np.einsum("ij,ij->i", p, p) > P_NORM_EPS
+    p, q = p[live], q[live]
+    if p.shape[0] == 0:
+        return True
     if not problem.has_bounds and p.shape[0] == 1:
         return True
+    return _margin(p, q, problem.lower, problem.upper) >= -INFEASIBILITY_MARGIN
+
+
+def _margin(p: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
+    """``t*`` of the margin LP (−inf when the LP fails), scaled for conditioning.
+
+    With ``v = σu`` (σ the largest ``|q_i| / ‖p_i‖∞``, at least 1) and each row
+    divided by its largest coefficient, the LP's entries are O(1) even where
+    ‖p‖ ~ 1e-6 and q ~ 1e10 ask for ‖v‖ ~ 1e16 (HiGHS drops matrix entries
+    below 1e-9).
+    """
     from scipy.optimize import linprog
 
+    m = p.shape[1]
+    weight = 1.0 + np.abs(q)
+    pinf = np.abs(p).max(axis=1)
+    sigma = max(1.0, float(np.max(np.abs(q) / pinf)))
+    ps = p * sigma
+    row_scale = np.maximum(np.abs(ps).max(axis=1), weight)
+    # variables (u, t): −σp_iᵀu + w_i t ≤ −q_i, each row divided by its largest entry
+    A = np.hstack([-ps, weight[:, None]]) / row_scale[:, None]
+    b = -q / row_scale
     bounds = [
-        (None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi)
-        for lo, hi in zip(problem.lower, problem.upper)
-    ]
-    # Feasible within the tolerance finalize() accepts, so the two never disagree.
-    from ._finalize import FEASIBILITY_TOL
-
-    slackened = q - FEASIBILITY_TOL * (1.0 + np.abs(q))
-    res = linprog(np.zeros(problem.m), A_ub=-p, b_ub=-slackened, bounds=bounds, method="highs")
-    return bool(res.status == 0)
+        (None if not np.isfinite(lo) else lo / sigma, None if not np.isfinite(hi) else hi / sigma)
+        for lo, hi in zip(lower.tolist(), upper.tolist())
+    ] + [(None, 1.0)]
+    c = np.zeros(m + 1)
+    c[-1] = -1.0
+    res = linprog(c, A_ub=A, b_ub=b, bounds=bounds, method="highs")
+    if res.status != 0 or res.x is None:
+        return -np.inf
+    return float(res.x[-1])

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validate import as_bound_array, as_float_array
+from ._validate import as_bound_array, as_float_array, as_positive_float
 from .exceptions import ProblemError
 
 __all__ = ["ICBFProblem", "QPMatrices"]
@@ -105,9 +105,7 @@ class ICBFProblem:
             if soft.shape != (k,) or soft.dtype.kind not in "bi":
                 raise ProblemError(f"soft must be a bool array of shape ({k},), got {soft!r}")
             soft = soft.astype(bool)
-        rho = float(self.slack_weight)
-        if not np.isfinite(rho) or rho <= 0:
-            raise ProblemError(f"slack_weight must be a finite positive float, got {rho}")
+        rho = as_positive_float("slack_weight", self.slack_weight)
         if self.slack_mode not in ("exact", "penalty"):
             raise ProblemError(f"slack_mode must be 'exact' or 'penalty', got {self.slack_mode!r}")
         v_lb = as_bound_array("v_lb", self.v_lb, m, -np.inf)
@@ -122,9 +120,7 @@ class ICBFProblem:
                 raise ProblemError("u_lb / u_ub need the current input u and the step dt")
             u = as_float_array("u", self.u, (m,))
             phi = np.zeros(m) if self.phi is None else as_float_array("phi", self.phi, (m,))
-            dt = float(self.dt)
-            if not np.isfinite(dt) or dt <= 0:
-                raise ProblemError(f"dt must be a finite positive float (seconds), got {self.dt}")
+            dt = as_positive_float("dt", self.dt, "seconds")
             u_lb = as_bound_array("u_lb", self.u_lb, m, -np.inf)
             u_ub = as_bound_array("u_ub", self.u_ub, m, np.inf)
             if np.any(u_lb > u_ub):

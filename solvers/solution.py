@@ -20,6 +20,12 @@ class Status(str, Enum):
     - ``solver-failed``: the back-end raised or did not converge; ``v`` is the fallback.
     - ``fallback``: the back-end returned a point that fails the feasibility check;
       ``v`` is the fallback.
+    - ``time-limit``: the back-end did not return an optimal point within the call's
+      ``time_limit`` (it stopped at its own limit, or was abandoned); ``v`` is the
+      fallback.
+
+    An optimal status is given only to a point that passes the honesty rule
+    (``solvers.certify``, docs/reliability.md).
     """
 
     SOLVED = "solved"
@@ -28,6 +34,7 @@ class Status(str, Enum):
     INFEASIBLE = "infeasible"
     SOLVER_FAILED = "solver-failed"
     FALLBACK = "fallback"
+    TIME_LIMIT = "time-limit"
 
     def __str__(self) -> str:
         return self.value

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
+from safefilter.systems import SYSTEM_NAMES, make_system
 from solvers import ProblemError
 
 CENTER, RADIUS = np.array([1.0, 0.0]), 0.4
@@ -280,3 +281,231 @@ def test_torch_barrier_values_take_one_point_like_the_guards_pass_it() -> None:
     )
     out, res = filt.filter(x, u)
     assert np.all(np.isfinite(out)) and res.solution.optimal
+
+
+# ---------------------------------------------------------------- never blocks
+def test_every_solve_gets_the_filter_time_limit(monkeypatch) -> None:
+    import safefilter.filter as filter_module
+
+    seen: list[dict] = []
+    real = filter_module.solve_qp
+
+    def recording(problem, solver=None, **options):
+        seen.append(options)
+        return real(problem, solver, **options)
+
+    monkeypatch.setattr(filter_module, "solve_qp", recording)
+    veh = sf.Vehicle()
+    default = sf.ICBFFilter(veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1)
+    assert 0.0 < default.time_limit <= 1.0  # the documented default: at most a second
+    default.step(np.array([0.5, 0.5, 0.1]), np.array([0.1, 0.0]))
+    tight = sf.ICBFFilter(
+        veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1, time_limit=0.25
+    )
+    tight.step(np.array([0.5, 0.5, 0.1]), np.array([0.1, 0.0]))
+    if not hasattr(solvers_package(), "DEFAULT_TIME_LIMIT"):
+        pytest.skip("this solvers package takes no time_limit")
+    assert [s.get("time_limit") for s in seen] == [default.time_limit, 0.25]
+
+
+def solvers_package():
+    import solvers
+
+    return solvers
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("inf"), float("nan"), "soon"])
+def test_time_limit_must_be_a_finite_positive_number_of_seconds(bad) -> None:
+    with pytest.raises(ProblemError, match="time_limit"):
+        _user_filter(time_limit=bad)
+
+
+def test_a_solve_that_reaches_the_time_limit_falls_back_flagged() -> None:
+    import threading
+
+    from solvers import ICBFSolution, Status, registry
+
+    if not hasattr(Status, "TIME_LIMIT"):
+        pytest.skip("this solvers package has no time-limit status")
+    release = threading.Event()
+
+    class Stuck:
+        """A back-end that does not return until released (a hung solver)."""
+
+        name = "stuck_for_test"
+
+        def solve(self, problem, **options):
+            release.wait(5.0)
+            return ICBFSolution(
+                np.zeros(problem.m), np.zeros(problem.k), Status.SOLVED, (), "", 0.0
+            )
+
+    registry.register(Stuck())
+    try:
+        box = sf.Box([-1.0, -1.0], [1.0, 1.0])
+        filt = sf.ICBFFilter(
+            _single_integrator, sf.FunctionBarrier(_disc_barrier), dt=0.05, gamma=2.0,
+            solver="stuck_for_test", time_limit=0.05, guards=[sf.InputSetGuard(box)],
+        )  # fmt: skip
+        # heading into the disc: the fallback v is the closed form of the violated row
+        u, res = filt.filter(np.array([0.5, 0.0]), np.array([1.0, 0.0]))
+    finally:
+        release.set()
+        registry._BACKENDS.pop("stuck_for_test", None)
+    assert str(res.status) == "time-limit" and res.fallback
+    assert "time-limit" in res.flags and res.solution.message
+    assert np.all(np.isfinite(u)) and np.all(np.isfinite(res.v))
+    p, q = res.p[0], res.q[0]
+    assert q > 0 and np.allclose(res.v, q * p / (p @ p))  # solvers.fallback's closed form
+
+
+def test_reset_clears_the_solver_back_ends_state(monkeypatch) -> None:
+    solvers = solvers_package()
+    calls: list[int] = []
+    monkeypatch.setattr(solvers, "reset_solver_state", lambda: calls.append(1), raising=False)
+    filt = _user_filter()
+    filt.reset()
+    filt.reset(u0=np.zeros(2))
+    assert len(calls) == 2
+
+
+# ------------------------------------------------------------------ never NaN
+def _counting(fn):
+    calls: list[int] = []
+
+    def wrapped(*args):
+        calls.append(1)
+        return fn(*args)
+
+    return wrapped, calls
+
+
+def test_shapes_are_checked_before_any_model_runs() -> None:
+    dynamics, calls = _counting(_single_integrator)
+    filt = sf.ICBFFilter(
+        dynamics, sf.FunctionBarrier(_disc_barrier), dt=0.05, state_dim=2, input_dim=2
+    )
+    wrong = [
+        (np.zeros(2), np.zeros(3)),
+        (np.zeros(3), np.zeros(2)),
+        (np.zeros((2, 1)), np.zeros(2)),
+    ]
+    for x, nominal in wrong:
+        with pytest.raises(ProblemError, match="must have shape"):
+            filt.filter(x, nominal)
+    assert calls == []
+    veh = sf.Vehicle()  # a built-in system's dynamics give n and m
+    step = sf.ICBFFilter(veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1)
+    with pytest.raises(ProblemError, match=r"u must have shape \(2,\), got \(3,\)"):
+        step.step(np.array([0.5, 0.5, 0.0]), np.array([0.1, 0.0, 0.0]))
+    with pytest.raises(ProblemError, match=r"u must have shape \(2,\), got \(1,\)"):
+        step.step(np.array([0.5, 0.5, 0.0]), np.array([0.1]))
+
+
+def test_a_refused_first_call_leaves_the_filter_usable() -> None:
+    """The held input is kept only once a step passed its checks."""
+    veh = sf.Vehicle()
+    filt = sf.ICBFFilter(veh.dynamics, veh.analytic_barrier(), dt=0.1, gamma=5.0)
+    with pytest.raises(ProblemError, match="u_nominal must have shape"):
+        filt.filter(np.array([0.5, 0.5, 0.0]), np.zeros(3))
+    assert filt.applied_input is None
+    u, res = filt.filter(np.array([0.5, 0.5, 0.0]), np.array([0.1, 0.0]))
+    assert u.shape == (2,) and np.all(np.isfinite(u)) and not res.flags
+
+
+def test_a_user_model_that_fails_on_the_first_wrong_shape_is_named() -> None:
+    def dynamics(x, u):
+        return np.array([[1.0, 0.0], [0.0, 1.0]]) @ u  # (2,) u only
+
+    filt = sf.ICBFFilter(dynamics, sf.FunctionBarrier(_disc_barrier), dt=0.05)
+    with pytest.raises(ProblemError, match=r"raised ValueError at the first call.*\(3,\)"):
+        filt.filter(np.zeros(2), np.zeros(3))
+
+
+BAD_VALUES = [np.nan, np.inf, -np.inf, 1e300, -1e300]
+
+
+@pytest.mark.parametrize("value", BAD_VALUES)
+@pytest.mark.parametrize("where", ["x", "u", "both"])
+def test_step_on_a_bad_value_falls_back_finite_and_flagged(where, value) -> None:
+    veh = sf.Vehicle()
+    make = lambda **kw: sf.ICBFFilter(  # noqa: E731
+        veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1, gamma=5.0,
+        guards=[sf.InputSetGuard(veh.input_set), sf.BarrierGuard()], **kw,
+    )  # fmt: skip
+    x, u = np.array([0.5, 0.5, 0.1]), np.array([0.1, 0.0])
+    for index in range(3):
+        bad_x, bad_u = x.copy(), u.copy()
+        if where in ("x", "both"):
+            bad_x[index] = value
+        if where in ("u", "both"):
+            bad_u[index % 2] = value
+        u_next, res = make().step(bad_x, bad_u)
+        assert np.all(np.isfinite(u_next)) and np.all(np.isfinite(res.v))
+        assert res.flags == ("non-finite-input",) and res.fallback
+        named = "u" if where != "x" else "x"
+        assert res.solution.message.startswith(f"{named} ")
+        if where == "x":
+            assert np.array_equal(u_next, u)  # a fine input is held
+        else:
+            assert np.array_equal(u_next, [0.0, 0.0])  # the input set's centre
+        with pytest.raises(ProblemError, match=f"^{named} (is not finite|has a norm)"):
+            make(strict=True).step(bad_x, bad_u)
+
+
+@pytest.mark.parametrize("value", BAD_VALUES)
+def test_filter_on_a_bad_nominal_holds_and_flags_it(value) -> None:
+    filt = _user_filter()
+    x = np.array([-0.5, 0.1])
+    held, _ = filt.filter(x, np.array([0.5, 0.0]))
+    u, res = filt.filter(x, np.array([value, 0.0]))
+    assert np.all(np.isfinite(u)) and "non-finite-input" in res.flags
+    assert "u_nominal" in res.solution.message
+    with pytest.raises(ProblemError, match="u_nominal"):
+        _user_filter(strict=True).filter(x, np.array([value, 0.0]))
+
+
+def test_a_huge_state_never_reaches_the_input_set_guard_as_nan() -> None:
+    """A finite u with a state of 1e300: the input-set guard's step length (inf/inf in
+    plain arithmetic) must not turn into NaN."""
+    veh = sf.Vehicle()
+    filt = sf.ICBFFilter(
+        veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1, gamma=5.0,
+        guards=[sf.InputSetGuard(veh.input_set)],
+    )  # fmt: skip
+    u = np.array([0.1, 0.0])
+    for x, flags in [
+        ([1e300, 1e300, 0.1], ("non-finite-input",)),
+        ([0.5, 0.5, 1e300], ("non-finite-input",)),
+        ([1e60, -1e60, 0.1], ()),  # within the domain: an ordinary step
+    ]:
+        u_next, res = filt.step(np.array(x), u)
+        assert np.all(np.isfinite(u_next)) and np.linalg.norm(u_next) <= 0.5 + 1e-12
+        assert res.flags == flags and (not flags or res.solution.message)
+
+
+def test_builtin_models_never_raise_math_errors_on_infinite_angles() -> None:
+    """math.cos(inf) raises ValueError: the models' scalar paths must not call it on an
+    infinite angle (they return NaN, which the filter flags)."""
+    for system in [make_system(n) for n in SYSTEM_NAMES] + [sf.AdaptiveCruiseControl()]:
+        n, m = system.state_dim, system.input_dim
+        barrier = system.analytic_barrier()
+        nominal = getattr(system, "nominal", None)
+        policy = None
+        if system.name == "acc":
+            policy = system.nominal
+        elif callable(nominal):
+            policy = nominal()
+        for index in range(n + m):
+            for value in (np.inf, -np.inf, np.nan):
+                x, u = np.full(n, 0.3), np.full(m, 0.1)
+                if index < n:
+                    x[index] = value
+                else:
+                    u[index - n] = value
+                with np.errstate(all="ignore"):
+                    system.dynamics(x, u)
+                    barrier.rows(x, u)
+                    if policy is not None:
+                        policy(x)
+                        sf.TrackingLaw(policy, system.dynamics)(x, u)

@@ -301,3 +301,39 @@ def test_last_passing_warm_start_keeps_the_bisection_answer() -> None:
         _, s = _last_passing(patchy, good, bad, b, hint)
         assert s == 0.0 or patchy(good + s * (bad - good))
         assert s + delta >= 1.0 or not patchy(good + (s + delta) * (bad - good))
+
+
+@pytest.mark.parametrize("scale", [1e150, 1e200, 1e300])
+def test_input_set_guard_ends_on_the_ball_whatever_the_step_length(scale) -> None:
+    """u_next far outside U: the answer is on ∂U along the step, never inf/inf = NaN."""
+    ball = sf.Ball(np.zeros(2), 0.5)
+    guard = sf.InputSetGuard(ball)
+    u = np.array([0.1, -0.2])
+    direction = np.array([0.6, 0.8])
+    step = sf.guards.GuardStep(np.zeros(3), u, np.ones(1), None, None, 0.1, False)
+    out, changed = guard.apply(step, u + scale * direction)
+    assert changed and np.all(np.isfinite(out))
+    assert abs(np.linalg.norm(out) - 0.5) < 1e-12
+    assert np.allclose((out - u) / np.linalg.norm(out - u), direction, atol=1e-12)
+    outside = sf.guards.GuardStep(
+        np.zeros(3), np.array([scale, 0.0]), np.ones(1), None, None, 0.1, False
+    )
+    projected, changed = guard.apply(outside, np.array([scale, scale]))
+    assert changed and np.allclose(projected, [0.5 / np.sqrt(2), 0.5 / np.sqrt(2)])
+
+
+def test_look_ahead_guard_treats_a_model_that_raises_as_failing() -> None:
+    """A barrier whose values raise (math.cos(inf) inside) at the predicted state: the
+    step moves to the backup, it does not raise."""
+
+    def values(x, u):
+        if abs(x[0]) > 1.0:
+            raise ValueError("math domain error")
+        return np.array([1.0])
+
+    guard = sf.LookaheadGuard(backup_input=np.zeros(1))
+    step = sf.guards.GuardStep(
+        np.zeros(1), np.zeros(1), np.ones(1), values, lambda x, u: 100.0 * u, 0.1, False
+    )
+    out, changed = guard.apply(step, np.array([1.0]), np.zeros(1))
+    assert changed and np.all(np.isfinite(out)) and abs(out[0]) < 1.0

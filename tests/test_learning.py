@@ -394,16 +394,18 @@ def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
     np.testing.assert_allclose(sup.policy(x1), pi_plain)
     u1, info = sup(x1, np.zeros(2))
     assert np.all(np.isfinite(u1)) and info.filter_result is not None
-    # the compiled step of the same run: the numpy filter's inputs, here and supervised
-    from learning import filter_from_run, fused_available
+    # the compiled step of the same run (generated C): the numpy filter's inputs, here
+    # and supervised
+    from learning import filter_from_run
 
-    if fused_available():
-        plain, fused = filter_from_run(run), filter_from_run(run, compiled="float64")
+    has_casadi = importlib.util.find_spec("casadi") is not None
+    if has_casadi and importlib.import_module("learning.export").c_compiler() is not None:
+        plain, compiled = filter_from_run(run), filter_from_run(run, compiled="float64")
         for xk in (x1, np.array([0.2, 0.9, -1.0]), np.array([1.1, 0.1, 3.0])):
-            np.testing.assert_allclose(fused(xk, u1)[0], plain(xk, u1)[0], atol=1e-11)
-        sup_fused = supervised_filter_from_run(run, compiled="float64")
+            np.testing.assert_allclose(compiled(xk, u1)[0], plain(xk, u1)[0], atol=1e-11)
+        sup_compiled = supervised_filter_from_run(run, compiled="float64")
         sup.reset()
-        np.testing.assert_allclose(sup_fused(x1, np.zeros(2))[0], sup(x1, np.zeros(2))[0])
+        np.testing.assert_allclose(sup_compiled(x1, np.zeros(2))[0], sup(x1, np.zeros(2))[0])
     assert all((out / f).exists() for f in metrics["figures"])
     assert "success" in pipeline.format_table(metrics)
     # the benchmark's like-for-like oracle: true model and barrier, this run's π_θ

@@ -166,14 +166,33 @@ def test_cli_help_and_unknown_command() -> None:
     assert main(["no-such-command"]) == 2
 
 
-def test_compiled_step_is_built_where_a_c_compiler_is() -> None:
-    """setup.py's extension is optional (the install succeeds without a compiler); where
-    one is on PATH a failed build must not pass unnoticed as skipped fused tests."""
-    import shutil
-
-    if not any(shutil.which(cc) for cc in ("cc", "gcc", "clang")):
-        pytest.skip("no C compiler on PATH: the numpy step is the only one")
+def test_compiled_step_builds_where_a_c_compiler_is(tmp_path: Path) -> None:
+    """``learning.export.compile_filter`` generates and compiles the learned step at run
+    time, into an empty cache folder; where a compiler is on PATH a failed build must
+    not pass unnoticed as skipped compiled-step tests, and the benchmark's closed-form
+    rows run it."""
     pytest.importorskip("torch")
-    from learning.fused_filter import fused_available
+    pytest.importorskip("casadi")
+    from learning.export import c_compiler, compile_filter
 
-    assert fused_available(), "learning._fused_step did not build: see pip's build log"
+    if c_compiler() is None:
+        pytest.skip("no C compiler on PATH: the numpy step is the only one")
+    import numpy as np
+    import torch
+
+    from learning.fast_inference import NumpyBarrier, NumpyDynamics, NumpyPolicy
+    from learning.networks import BarrierNet, DynamicsNet, PolicyNet
+    from safefilter.experiments.methods import learned_step
+    from safefilter.filter import ICBFFilter
+    from safefilter.integral_law import TrackingLaw
+
+    torch.manual_seed(0)
+    F = NumpyDynamics(DynamicsNet(3, 2, hidden=(8,)))
+    pi = NumpyPolicy(PolicyNet(3, 2, hidden=(8,)))
+    h = NumpyBarrier(BarrierNet(3, 2, hidden=(8,)))
+    ref = ICBFFilter(F, h, TrackingLaw(pi, F, 10.0), dt=0.1, mode="closed_form")
+    fast = compile_filter(ref, tmp_path / "cache")
+    assert fast.library.parent == tmp_path / "cache" and fast.library.exists()
+    x, u = np.array([0.1, 0.2, 0.3]), np.array([0.05, -0.05])
+    np.testing.assert_allclose(fast.step(x, u)[0], ref.step(x, u)[0], atol=1e-12)
+    assert learned_step("learned-cf") == "compiled"

@@ -87,7 +87,7 @@ def readme() -> Readme:
 
 
 def test_readme_has_the_documented_blocks() -> None:
-    assert len(BLOCKS) == 5, f"README.md has {len(BLOCKS)} python blocks, this test knows 5"
+    assert len(BLOCKS) == 6, f"README.md has {len(BLOCKS)} python blocks, this test knows 6"
     assert "sf.Vehicle()" in BLOCKS[0], "the first block must stay the built-in vehicle"
 
 
@@ -147,6 +147,16 @@ def test_verify_your_own_barrier(readme: Readme) -> None:
     assert report.violations["finite_values"] == 0
     assert report.violations["icbf_condition"] == 0  # p = 2(x − c) ≠ 0 on S
     assert report.rates["bounded_icbf_condition"] < 0.01
+
+
+def test_certify_your_own_barrier(readme: Readme) -> None:
+    """The disc barrier holds the bounded condition on all of S (2xu − 2u² − h ≤ 2|u| there):
+    no counterexample, and only the cells at the margin-0 tangency points (±1, 0) undecided."""
+    ns = readme.run_through(_block("certify_icbf("))
+    cert = ns["cert"]
+    assert len(cert.counterexamples) == 0 and cert.falsified_fraction == 0.0
+    assert cert.certified_fraction > 0.99
+    assert cert.verdict().startswith("certified on ")
 
 
 def test_gymnasium_wrapper_stops_the_car_at_the_obstacle(readme: Readme) -> None:

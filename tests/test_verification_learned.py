@@ -196,3 +196,51 @@ def test_verify_command_maps_its_flags_to_the_settings(tmp_path, capsys):
     capsys.readouterr()
     assert main([str(run), "--samples", "0", "--out", str(out), "--no-progress"]) == 2
     assert "SamplingSettings.samples" in capsys.readouterr().err
+
+
+def test_verify_certify_writes_a_certificate_and_refines_with_accept(tmp_path, capsys):
+    from safefilter.commands.verify import main
+    from solvers.atomic_io import atomic_savez
+
+    run = _fake_run(tmp_path)
+    d = np.load(run / "data" / "D_h.npz")
+    atomic_savez(
+        run / "data" / "D_h_test.npz", states=d["states"], inputs=d["inputs"], safe=d["safe"]
+    )
+    out = tmp_path / "out"
+    base = [str(run), "--certify", "--budget-s", "20", "--max-cells", "1000", "--out", str(out)]
+    assert main([*base, "--no-progress"]) == 0
+    cert = json.loads((out / "certificate" / "certificate.json").read_text())
+    assert sum(
+        cert["fractions"][k] for k in ("certified", "falsified", "undecided")
+    ) == pytest.approx(1.0)
+    assert (
+        cert["budget"]["cells_bounded"] <= 1000 and (out / "certificate" / "report.html").exists()
+    )
+    before = (run / "models" / "barrier.pt").read_bytes()
+    flags = ["--refine", "1", "--refine-steps", "5", "--accept", "--no-progress"]
+    assert main([*base, *flags]) == 0
+    ref = json.loads((out / "certificate-refined" / "refinement.json").read_text())
+    assert [h["round"] for h in ref["history"]] == [0, 1]
+    if ref["best_round"] > 0:
+        assert (run / "models" / "barrier_before_refinement.pt").read_bytes() == before
+    else:
+        assert (run / "models" / "barrier.pt").read_bytes() == before
+    capsys.readouterr()
+    assert main([str(run), "--accept", "--no-progress"]) == 2
+
+
+def test_verify_command_gives_the_same_report_on_local_workers(tmp_path, capsys):
+    """The checking step's chunks on two worker processes (the run rebuilt in each) give the
+    report a single process gives, timing and command aside."""
+    from safefilter.commands.verify import main
+
+    run = _fake_run(tmp_path)
+    reports = []
+    for flags in (["--executor", "serial"], ["--executor", "local", "--workers", "2"]):
+        out = tmp_path / flags[1]
+        common = ["--resolution", "4", "--chunk-size", "300", "--lipschitz-pairs", "200"]
+        assert main([str(run), *common, "--out", str(out), "--no-progress", *flags]) == 0
+        rep = read_report(out)
+        reports.append({k: v for k, v in rep.items() if k not in ("timing", "command")})
+    assert json.dumps(reports[0], sort_keys=True) == json.dumps(reports[1], sort_keys=True)

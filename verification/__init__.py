@@ -14,6 +14,8 @@ torch (it is the verifier's array library); ``import safefilter`` does not.
 from __future__ import annotations
 
 from .api import system_labels, verify_icbf
+from .branch_and_bound import CertifySettings, certify_icbf, point_margin
+from .certificate import STATUS_NAMES, Certificate
 from .certify import CellCertificate, certify_cells
 from .checks import CHECK_DESCRIPTIONS, CHECK_NAMES, run_checks
 from .lipschitz import (
@@ -42,6 +44,11 @@ from .settings import (
 
 __all__ = [
     "CHECK_DESCRIPTIONS",
+    "Certificate",
+    "CertifySettings",
+    "STATUS_NAMES",
+    "certify_icbf",
+    "point_margin",
     "CHECK_NAMES",
     "CellCertificate",
     "CheckSettings",

@@ -87,6 +87,8 @@ def verify_icbf(
     settings: VerifySettings = _DEFAULT_SETTINGS,
     safe: Labels | None = None,
     command: Sequence[str] | None = None,
+    executor: Any = None,
+    source: Any = None,
 ) -> VerificationReport:
     """Check the ICBF conditions of ``h`` at every point of a grid or sample of X × U.
 
@@ -114,6 +116,11 @@ def verify_icbf(
         When None, S = {h ≥ 0}.
     command : sequence of str, optional
         Command line recorded in the report (default ``sys.argv``).
+    executor : solvers.executors.Executor or ExecutorOptions, optional
+        Where the checking step's chunks run (None: in this process); the report is the
+        same on every executor.
+    source : verification.sweep.ModelSource, optional
+        How a worker rebuilds h, F, phi and safe (default: they are pickled).
 
     Returns
     -------
@@ -138,7 +145,9 @@ def verify_icbf(
         dtype = settings.dtype or model_dtype(h)
         # 2. check
         probe_centre(h, F, phi, box, settings, safe, dtype)
-        sweep = check_points(h, F, phi, sampler, settings, safe, dtype)
+        sweep = check_points(
+            h, F, phi, sampler, settings, safe, dtype, executor=executor, source=source
+        )
         # 3. bound
         grid = sampler if isinstance(sampler, GridSampler) else None
         lips = margin_constants(

@@ -12,20 +12,33 @@ report's histograms), and ``max over S of ‖v*‖ = max(q, 0)/‖p‖``.
 from __future__ import annotations
 
 import math
+import pickle
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
-from .checks import CHECK_NAMES, CheckAccumulator, evaluate_points, run_checks
+from solvers.exceptions import ProblemError
+
+from .checks import CHECK_NAMES, CheckAccumulator, CheckOutcome, evaluate_points, run_checks
 from .samplers import GridSampler, ProductBox, Sampler, VerificationWarning
 from .settings import VerifySettings
 
-__all__ = ["SweepResult", "model_dtype", "probe_centre", "check_points", "HIST_KEEP"]
+__all__ = [
+    "ChunkResult",
+    "ChunkTask",
+    "HIST_KEEP",
+    "ModelSource",
+    "SweepResult",
+    "check_chunk",
+    "check_points",
+    "model_dtype",
+    "probe_centre",
+]
 
 HIST_KEEP = 200_000
 """Points (about) kept, over all chunks, for the histograms of report.html."""
@@ -106,6 +119,117 @@ def probe_centre(
         )
 
 
+class ModelSource(Protocol):
+    """A small picklable recipe for the models, rebuilt once per worker process.
+
+    ``key`` names the models (for the worker's cache); ``load()`` returns
+    ``(h, F, phi, safe)`` as ``check_points`` takes them (``safe`` may be None).
+    """
+
+    key: str
+
+    def load(self) -> tuple[Any, Any, Any, Labels | None]: ...
+
+
+@dataclass(frozen=True)
+class _PickledModels:
+    """Models shipped as they are (picklable torch modules or functions)."""
+
+    payload: bytes
+    key: str
+
+    def load(self) -> tuple[Any, Any, Any, Labels | None]:
+        return pickle.loads(self.payload)
+
+
+@dataclass(frozen=True)
+class ChunkTask:
+    """One chunk of points for a worker: the models' recipe, the points z (c, n + m), the
+    chunk's index and first point, the box's split, and the settings."""
+
+    source: Any
+    index: int
+    start: int
+    z: np.ndarray
+    n: int
+    settings: VerifySettings
+    dtype: str
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """Every check's outcome at the chunk's points, and what the sweep keeps of them."""
+
+    start: int
+    outcomes: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    x: np.ndarray
+    u: np.ndarray
+    h: np.ndarray
+    p_norm: np.ndarray
+    q: np.ndarray
+    safe: np.ndarray | None
+
+
+_LOADED: dict[str, tuple[Any, Any, Any, Labels | None]] = {}
+"""Models rebuilt in this process, by their recipe's key."""
+
+
+def _evaluate(
+    h: Any,
+    F: Any,
+    phi: Any,
+    safe: Labels | None,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    start: int,
+    settings: VerifySettings,
+) -> ChunkResult:
+    checks = settings.checks
+    batch = evaluate_points(h, F, phi, x, u, checks.gamma, safe, need_phi=checks.has_input_bounds)
+    res = run_checks(batch, checks)
+    return ChunkResult(
+        start=start,
+        outcomes={
+            c: (o.applies.numpy(), o.violated.numpy(), o.margin.detach().numpy())
+            for c, o in res.items()
+        },
+        x=batch.x.numpy(),
+        u=batch.u.numpy(),
+        h=batch.h.detach().numpy(),
+        p_norm=batch.p.detach().norm(dim=-1).numpy(),
+        q=batch.q.detach().numpy(),
+        safe=None if batch.safe is None else batch.safe.numpy(),
+    )
+
+
+def check_chunk(task: ChunkTask) -> ChunkResult:
+    """Evaluate one chunk in a worker (the models rebuilt once per process)."""
+    key = task.source.key
+    if key not in _LOADED:
+        _LOADED.clear()
+        _LOADED[key] = task.source.load()
+    h, F, phi, safe = _LOADED[key]
+    # a copy: the points may come from a read-only buffer (Ray's object store)
+    z = torch.tensor(task.z, dtype=getattr(torch, task.dtype))
+    return _evaluate(h, F, phi, safe, z[:, : task.n], z[:, task.n :], task.start, task.settings)
+
+
+def _source(h: Any, F: Any, phi: Any, safe: Labels | None, source: Any) -> Any:
+    if source is not None:
+        return source
+    try:
+        payload = pickle.dumps((h, F, phi, safe))
+    except Exception as err:  # noqa: BLE001 (any pickling failure means the same)
+        raise ProblemError(
+            "verify_icbf on an executor needs picklable h, F, phi and safe (torch modules or "
+            "module-level functions), or a `source` that rebuilds them in each worker "
+            f"(verification.sweep.ModelSource): {err}"
+        ) from err
+    import hashlib
+
+    return _PickledModels(payload, hashlib.sha256(payload).hexdigest())
+
+
 def check_points(
     h: Any,
     F: Any,
@@ -114,6 +238,9 @@ def check_points(
     settings: VerifySettings,
     safe: Labels | None,
     dtype: torch.dtype,
+    *,
+    executor: Any = None,
+    source: ModelSource | None = None,
 ) -> SweepResult:
     """Run every check at every point of ``sampler``, ``settings.sampling.chunk_size`` at a time.
 
@@ -132,18 +259,22 @@ def check_points(
         The N points z = (x, u) (a grid keeps per-cell arrays for the certificates).
     settings : VerifySettings
         ``checks`` (γ, v_max, p_tol, bounds, S), ``sampling.chunk_size``,
-        ``report.counterexamples`` (kept per check), ``seed`` (histogram subsample:
-        ``numpy.random.default_rng(seed + 1)``) and ``progress``.
+        ``report.counterexamples`` (kept per check), ``seed`` (histogram subsample of
+        chunk k: ``numpy.random.default_rng([seed + 1, k])``) and ``progress``.
     safe : callable x, u -> bool (c,), or None
         Ground-truth labels; adds ``label_agreement``.
     dtype : torch.dtype
         Dtype the points are evaluated in.
+    executor : solvers.executors.Executor or ExecutorOptions, optional
+        Where the chunks run (None: here). Chunks are folded in their order, so the
+        result does not depend on the executor or the number of workers.
+    source : ModelSource, optional
+        How a worker rebuilds h, F, phi and safe (default: they are pickled).
 
     Returns
     -------
     SweepResult
     """
-    checks = settings.checks
     box = sampler.box
     names = [c for c in CHECK_NAMES if c != "label_agreement" or safe is not None]
     acc = {c: CheckAccumulator(c, keep=settings.report.counterexamples) for c in names}
@@ -155,54 +286,78 @@ def check_points(
     cell_safe = np.zeros(n_cells, dtype=bool)
     chunk_size = settings.sampling.chunk_size
     keep_per_chunk = max(1, HIST_KEEP // max(1, math.ceil(total / chunk_size)))
-    hist_rng = np.random.default_rng(settings.seed + 1)
     hist_g: list[np.ndarray] = []
     hist_h: list[np.ndarray] = []
-    s_count = 0
-    max_vstar = 0.0
-    bar = None
-    if settings.progress:
-        from tqdm.auto import tqdm
+    state: dict[str, Any] = {"in_S": 0, "max_vstar": 0.0}
 
-        bar = tqdm(total=total, desc="verify_icbf", unit="pt", unit_scale=True, leave=False)
-    t0 = time.perf_counter()
-    for start, z in sampler.chunks(chunk_size):
-        x, u = box.split(torch.as_tensor(z, dtype=dtype))
-        batch = evaluate_points(
-            h, F, phi, x, u, checks.gamma, safe, need_phi=checks.has_input_bounds
-        )
-        res = run_checks(batch, checks)
-        count = len(batch.h)
+    def fold(k: int, r: ChunkResult) -> None:
+        count = len(r.h)
         for c in names:
-            acc[c].update(start, res[c], batch.x, batch.u)
-        g = res["bounded_icbf_condition"].margin
-        in_S = res["bounded_icbf_condition"].applies
-        s_count += int(in_S.sum())
+            a, v, mg = (torch.from_numpy(np.asarray(t)) for t in r.outcomes[c])
+            acc[c].update(
+                r.start, CheckOutcome(a, v, mg), torch.from_numpy(r.x), torch.from_numpy(r.u)
+            )
+        g = r.outcomes["bounded_icbf_condition"][2]
+        in_S = r.outcomes["bounded_icbf_condition"][0]
+        state["in_S"] += int(in_S.sum())
         if bool(in_S.any()):
             # ‖v*‖ = max(q, 0)/‖p‖: the smallest v_max for which the bounded form holds.
-            pn = batch.p.norm(dim=-1)[in_S]
-            qs = torch.relu(batch.q[in_S])
-            vstar = torch.where(qs > 0, qs / pn, torch.zeros_like(qs))
-            max_vstar = max(max_vstar, float(vstar.max()))
+            qs = np.maximum(r.q[in_S], 0.0)
+            pn = r.p_norm[in_S]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                vstar = np.where(qs > 0, qs / pn, 0.0)
+            state["max_vstar"] = max(state["max_vstar"], float(vstar.max()))
         if n_cells:
-            stop = start + count
-            cell_margin[start:stop] = g.float().numpy()
-            cell_h[start:stop] = batch.h.float().numpy()
-            cell_in_S[start:stop] = in_S.numpy()
-            if batch.safe is not None:
-                cell_safe[start:stop] = batch.safe.numpy()
-        sel = hist_rng.choice(count, size=min(keep_per_chunk, count), replace=False)
-        hist_g.append(g.double().numpy()[sel][in_S.numpy()[sel]])
-        hist_h.append(batch.h.double().numpy()[sel])
+            stop = r.start + count
+            cell_margin[r.start : stop] = g.astype(np.float32)
+            cell_h[r.start : stop] = r.h.astype(np.float32)
+            cell_in_S[r.start : stop] = in_S
+            if r.safe is not None:
+                cell_safe[r.start : stop] = r.safe
+        rng = np.random.default_rng([settings.seed + 1, k])
+        sel = rng.choice(count, size=min(keep_per_chunk, count), replace=False)
+        hist_g.append(np.asarray(g, dtype=np.float64)[sel][in_S[sel]])
+        hist_h.append(np.asarray(r.h, dtype=np.float64)[sel])
+
+    bar = None
+    t0 = time.perf_counter()
+    if executor is None:
+        if settings.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=total, desc="verify_icbf", unit="pt", unit_scale=True, leave=False)
+        for k, (start, z) in enumerate(sampler.chunks(chunk_size)):
+            x, u = box.split(torch.as_tensor(z, dtype=dtype))
+            r = _evaluate(h, F, phi, safe, x, u, start, settings)
+            fold(k, r)
+            if bar is not None:
+                bar.update(len(r.h))
         if bar is not None:
-            bar.update(count)
-    if bar is not None:
-        bar.close()
+            bar.close()
+    else:
+        from solvers.executors import use_executor
+
+        recipe = _source(h, F, phi, safe, source)
+        dname = str(dtype).replace("torch.", "")
+        tasks = [
+            ChunkTask(recipe, k, start, np.asarray(z), box.n, settings, dname)
+            for k, (start, z) in enumerate(sampler.chunks(chunk_size))
+        ]
+        pending: dict[int, ChunkResult] = {}
+        nxt = 0
+        with use_executor(executor) as runner:
+            for k, r in runner.map_unordered(
+                check_chunk, tasks, progress=settings.progress, desc="verify_icbf", unit="chunk"
+            ):
+                pending[k] = r
+                while nxt in pending:
+                    fold(nxt, pending.pop(nxt))
+                    nxt += 1
     return SweepResult(
         accumulators=acc,
         total=total,
-        points_in_S=s_count,
-        max_correction=max_vstar,
+        points_in_S=state["in_S"],
+        max_correction=float(state["max_vstar"]),
         cell_margin=cell_margin,
         cell_h=cell_h,
         cell_in_S=cell_in_S,

@@ -15,14 +15,20 @@ so an interrupted run resumes. Methods (``--methods``, default all available):
   (closed form; QP with the default back-end, daqp_direct; QP with OSQP
   direct; the paper's literal input update), with the look-ahead guard
   (``ICBFFilter(lookahead_guard=True)``). The closed-form rows (``learned-cf``,
-  ``learned-paper``, ± sup) run the compiled step (``learning.fused_filter``) where
-  it is built, else the numpy one (the report's notes say which);
+  ``learned-paper``, ± sup) run the compiled step (the generated C of
+  ``learning.export.compile_filter``) where casadi and a C compiler are available,
+  else the numpy one (the report's notes say which);
 - ``learned-cf-numpy``: ``learned-cf`` on the numpy step, beside the compiled one;
 - ``learned-struct-cf``, ``learned-struct-qp`` (and ``+sup``): the same with
   the structured barrier built from the geometry and F_θ
   (``learning.shaping.StructuredBarrier``, γ₀ = 5);
 - ``nmpc``: CasADi NMPC with obstacle and input-set constraints (baseline);
 - ``orca-mapf``, ``cadrl``: the baselines of ``safefilter.navigation.baselines``.
+
+Every (method, start) still to run is one task of one job (``--executor``: local
+processes, a Ray cluster with ``--address``, or this process); the records are the
+same on every executor, and the report says how many starts were rerun because their
+worker died.
 """
 
 from __future__ import annotations
@@ -36,22 +42,25 @@ from pathlib import Path
 
 import numpy as np
 
+from solvers.executors import make_executor
+
 from ..cli import (
+    add_executor_options,
     add_out_option,
     add_progress_option,
     add_seed_option,
-    add_workers_option,
     command_parser,
+    executor_options,
 )
-from ..experiments.harness import run_method, write_report
+from ..experiments.harness import run_methods, write_report
 from ..experiments.methods import (
     ALL_METHODS,
-    FUSED_VARIANTS,
+    COMPILED_VARIANTS,
     PAPER_NAMES,
     SUPERVISOR_SETTINGS,
     available_methods,
     build,
-    fused_precision,
+    compiled_precision,
     learned_step,
     run_fingerprint,
 )
@@ -83,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_seed_option(ap, "seed of the starts and of a random layout")
     ap.add_argument("--horizon", type=float, default=10.0, help="T (s)")
-    add_workers_option(ap, "the closed loops")
+    add_executor_options(ap, "the closed loops")
     add_out_option(ap, None, "output folder (default: out/benchmark/SYSTEM-PRESET-seedSEED)")
     add_progress_option(ap)
     return ap
@@ -108,7 +117,6 @@ def main(argv: list[str] | None = None) -> int:
         run_dir=run_dir,
         dt=dt,
     )
-    records = {}
     t0 = time.perf_counter()
     layout = {
         "system": args.system,
@@ -116,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         "radii": np.asarray(system.obstacles.radii).tolist(),
     }
     trained = run_fingerprint(run_dir)
+    configs = {}
     for method in methods:
         uses_run = method.startswith(("learned", "oracle-pi"))
         config = {**layout, "run": trained} if uses_run else dict(layout)
@@ -123,20 +132,27 @@ def main(argv: list[str] | None = None) -> int:
             config["supervisor"] = SUPERVISOR_SETTINGS
         if method.startswith(("learned", "oracle")):  # the filter rows' guards
             config["guards"] = "warm-start"
-        if learned_step(method) == "fused":  # numpy-step records are not reused for these
-            config["step"] = f"fused-{fused_precision(args.system)}"
-        records[method] = run_method(
+        if learned_step(method) == "compiled":  # numpy-step records are not reused for these
+            config["step"] = f"compiled-{compiled_precision(args.system)}"
+        configs[method] = config
+    with make_executor(executor_options(args)) as executor:
+        records = run_methods(
             builder,
-            method,
+            methods,
             starts,
             out,
             horizon=args.horizon,
             dt=dt,
-            workers=args.workers,
             progress=not args.no_progress,
-            config=config,
+            configs=configs,
+            executor=executor,
         )
-        print(f"{method}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+        ran = executor.describe()
+    print(
+        f"{len(methods)} methods × {args.starts} starts: done ({time.perf_counter() - t0:.0f} s; "
+        f"{ran['tasks']} run, {ran['retries']} rerun after a lost worker)",
+        file=sys.stderr,
+    )
     if "learned-cf" in records:
         system = build(
             "learned-cf",
@@ -155,20 +171,26 @@ def main(argv: list[str] | None = None) -> int:
         "the system's own model (safefilter.navigation.baselines.tracking), so costs are "
         "comparable.",
         *[f"not run: {s}" for s in skipped],
+        f"Executor: {ran['executor']}"
+        + (f" at {ran['address']}" if ran["address"] else "")
+        + f", {ran['workers']} workers; {ran['tasks']} starts run here, {ran['retries']} "
+        "rerun because their worker died (records are the same on every executor).",
     ]
-    fused = [m for m in methods if learned_step(m) == "fused"]
-    numpy_only = [m for m in methods if m.removesuffix("+sup") in FUSED_VARIANTS and m not in fused]
-    if fused:
-        precision = fused_precision(args.system)
+    compiled = [m for m in methods if learned_step(m) == "compiled"]
+    numpy_only = [
+        m for m in methods if m.removesuffix("+sup") in COMPILED_VARIANTS and m not in compiled
+    ]
+    if compiled:
+        precision = compiled_precision(args.system)
         notes.append(
-            f"{', '.join(fused)}: the compiled step (learning.fused_filter: the numpy step's "
-            f"math and guards in one C call, networks in {precision}); learned-cf-numpy is "
-            "learned-cf on the numpy step."
+            f"{', '.join(compiled)}: the compiled step (learning.export.compile_filter: the "
+            f"numpy step's math and guards generated as C by CasADi, one call, every quantity "
+            f"in {precision}); learned-cf-numpy is learned-cf on the numpy step."
         )
     if numpy_only:
         notes.append(
-            f"{', '.join(numpy_only)}: numpy step (the compiled step is not built: reinstall "
-            "with a C compiler)."
+            f"{', '.join(numpy_only)}: numpy step (the compiled step needs casadi and a C "
+            "compiler: install the 'learning' extra and cc or gcc)."
         )
     if args.system != "vehicle":
         notes.append("CADRL in 3-D is planar CADRL plus an altitude loop.")

@@ -2,12 +2,16 @@
 
     safefilter solvers [--set {harvested,hard,all}] [--solvers NAME ...]
                        [--repeats R] [--out DIR] [--instances N]
+                       [--executor {serial,local,ray}] [--address ADDR] [--workers N]
 
 Harvests the filter QPs of seeded closed loops (``safefilter.experiments.harvest``; stored
 as ``DIR/instances/harvested.npz`` and reused when present), builds the hard
 set (``solvers.study.hard``), runs every installed back-end configuration on
 every instance (``solvers.study.runner``; results under ``DIR/results``, so a
 rerun resumes) and writes ``DIR/report.md``, the CSV tables and the figures.
+The (configuration, set) pairs run one after another in this process by default;
+``--executor local|ray`` runs them as parallel tasks, whose timings then share the
+machine with each other (the outcomes and errors are the same).
 """
 
 from __future__ import annotations
@@ -30,7 +34,14 @@ from solvers.study import (
 )
 from solvers.study.report import summarize
 
-from ..cli import add_out_option, add_progress_option, add_seed_option, command_parser
+from ..cli import (
+    add_executor_options,
+    add_out_option,
+    add_progress_option,
+    add_seed_option,
+    command_parser,
+    executor_options,
+)
 from ..experiments.harvest import harvest
 
 __all__ = ["main", "build_parser"]
@@ -73,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="quadrotor-pendulum closed loops to harvest (skipped if the system is absent)",
     )
     parser.add_argument("--no-resume", action="store_true", help="ignore stored results")
+    add_executor_options(parser, "the solver configurations", default="serial")
     add_progress_option(parser)
     return parser
 
@@ -145,6 +157,7 @@ def main(argv: list[str]) -> int:
             repeats=args.repeats,
             progress=not args.no_progress,
             resume=not args.no_resume,
+            executor=None if args.executor == "serial" else executor_options(args),
         )
         paths = write_report(result, args.out, command=command)
     except SafeFilterError as exc:

@@ -3,6 +3,9 @@
 ::
 
     safefilter verify RUN_DIR [--resolution N | --samples K] [--out DIR] [--refine ROUNDS]
+                              [--executor {serial,local,ray} [--address A] [--workers N]]
+    safefilter verify RUN_DIR --certify [--budget-s S] [--model-error EPS|auto]
+                              [--refine ROUNDS] [--accept]
 
 Loads the run with ``learning.checkpoints.load_run``, checks h_θ with F_θ and the
 learned φ over the system's state box and the input set's bounding box, both
@@ -12,7 +15,8 @@ u ∈ U), prints a summary and writes report.json / report.html /
 counterexamples.npz to ``--out`` (default ``RUN_DIR/verification``). With
 ``--refine R`` the counterexample loop fine-tunes a copy of h_θ for at most R
 rounds and writes the refined barrier and the final report to ``OUT/refined``;
-the run's own checkpoint is not touched.
+the run's own checkpoint is not touched. ``--certify`` proves the condition
+cell by cell instead (``safefilter.commands.certify_run``).
 
 This module is a composition root (it imports ``learning`` and ``verification``).
 """
@@ -82,6 +86,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--refine-steps", type=int, default=300, help="Adam steps per round")
+    from safefilter.cli import add_executor_options
+
+    add_executor_options(p, "the sampling checks' chunks", default="serial")
+    c = p.add_argument_group("certificate (sound bounds and branch-and-bound, docs/design.md §7.2)")
+    c.add_argument(
+        "--certify",
+        action="store_true",
+        help="certify the bounded ICBF condition on every cell of X x U instead of sampling",
+    )
+    c.add_argument("--budget-s", type=float, default=600.0, help="certification budget (s)")
+    c.add_argument(
+        "--model-error",
+        default="0",
+        metavar="EPS|auto",
+        help="certify for every dynamics within EPS of F (state units/s); 'auto': the 99%% "
+        "quantile of F's one-step error on held-out D_F",
+    )
+    c.add_argument(
+        "--accept",
+        action="store_true",
+        help="with --certify --refine: replace the run's barrier by the refined one "
+        "(the old one is kept as models/barrier_before_refinement.*)",
+    )
+    c.add_argument("--max-cells", type=int, default=2_000_000, help="cells bounded at most")
     p.add_argument(
         "--lipschitz-pairs",
         type=int,
@@ -131,6 +159,32 @@ class _SharedDynamics:
         return self._local.value
 
 
+class RunModels:
+    """The models of a run folder, rebuilt in each worker (``verification.sweep.ModelSource``)."""
+
+    def __init__(self, run_dir: Path, share_dynamics: bool = True) -> None:
+        self.run_dir = Path(run_dir).resolve()
+        # sharing F_θ's value between q and φ saves a pass at points; bounds need the module
+        self.share_dynamics = bool(share_dynamics)
+        stamp = [
+            (self.run_dir / "models" / f"{k}.pt").stat().st_mtime_ns
+            for k in ("barrier", "dynamics", "policy")
+        ]
+        self.key = f"{self.run_dir}:{stamp}:{self.share_dynamics}"
+
+    def load(self) -> tuple[Any, Any, Any, Any]:
+        from learning.checkpoints import load_run
+        from learning.phi import LearnedPhi
+        from verification import system_labels
+
+        run = load_run(self.run_dir)
+        dynamics = _SharedDynamics(run.dynamics) if self.share_dynamics else run.dynamics
+        phi = LearnedPhi(
+            run.policy, dynamics, run.gain, simple=bool(getattr(run.phi, "simple", False))
+        )
+        return run.barrier, dynamics, phi, system_labels(run.system)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command; returns 0 on success, 2 on bad input."""
     args = build_parser().parse_args(argv)
@@ -140,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     from learning.checkpoints import load_run
     from learning.data import load_dataset
     from learning.phi import LearnedPhi
+    from safefilter.cli import executor_options
     from solvers.atomic_io import atomic_write_text
     from solvers.exceptions import SafeFilterError
     from verification import (
@@ -155,6 +210,14 @@ def main(argv: list[str] | None = None) -> int:
         run = load_run(args.run_dir)
     except SafeFilterError as err:
         print(f"safefilter verify: {err}", file=sys.stderr)
+        return 2
+    executor = None if args.executor == "serial" else executor_options(args)
+    if args.certify:
+        from .certify_run import certify_run
+
+        return certify_run(args, run)
+    if args.accept:
+        print("safefilter verify: --accept needs --certify and --refine", file=sys.stderr)
         return 2
     system = run.system
     dynamics = _SharedDynamics(run.dynamics)
@@ -200,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
             settings=settings,
             safe=labels,
             command=command,
+            executor=executor,
+            source=None if executor is None else RunModels(args.run_dir),
         )
     except SafeFilterError as err:
         print(f"safefilter verify: {err}", file=sys.stderr)

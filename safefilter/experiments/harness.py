@@ -2,7 +2,9 @@
 per-start records (so a rerun resumes), a paper-style table, a CSV and figures.
 
 Methods are built by a picklable ``builder(method) -> controller`` so that the
-starts can run over local processes. Each record holds docs/design.md §5's metrics of
+starts can run on any executor (``solvers.executors``: serial, local processes or
+Ray); each task gets a small spec (builder, method, start index, x0) and returns the
+record, which this process writes. Each record holds docs/design.md §5's metrics of
 one (method, start) and the planar positions for the trajectory figure.
 """
 
@@ -14,21 +16,23 @@ import json
 import math
 import warnings
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+import solvers
 from safefilter.simulation import simulate, trajectory_metrics
 from safefilter.systems.base import position_index
 from solvers.atomic_io import atomic_write_text, save_figure
+from solvers.executors import Executor, ExecutorOptions, use_executor
 
 from .outcomes import OUTCOMES, classify_outcome, count_outcomes
 
 __all__ = [
     "PAPER_TABLES",
     "run_method",
+    "run_methods",
     "summarize",
     "write_report",
     "load_records",
@@ -77,6 +81,9 @@ def _record(
 
 def _worker(args: tuple) -> tuple[int, dict[str, Any]]:
     builder, method, index, x0, horizon, dt, tol = args
+    # A back-end with process-wide state (osqp_direct's warm start) would make a record
+    # depend on which starts ran before it in the same worker: every start begins cold.
+    solvers.reset_solver_state()
     system, controller = builder(method)
     return index, _record(system, controller, x0, horizon, dt, tol)
 
@@ -93,39 +100,103 @@ def run_method(
     workers: int = 1,
     progress: bool = True,
     config: dict[str, Any] | None = None,
+    executor: Executor | ExecutorOptions | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``method`` from every start; records already in ``out_dir`` are reused.
 
-    ``builder(method) -> (system, controller)`` must be picklable for
-    ``workers > 1`` (a module-level function). Records go to
-    ``out_dir/<method>/start_<i>.json``, written atomically. ``config`` (JSON-able:
-    the layout, seed, horizon, a fingerprint of the trained run, ...) is stored in
-    ``out_dir/<method>/config.json``; records made under another config are stale
-    and are deleted (with a warning) instead of being reused.
+    ``run_methods`` for one method (``config`` is its configuration).
     """
-    folder = Path(out_dir) / method
-    _drop_stale(
-        folder, {"horizon": horizon, "dt": dt, "goal_tolerance": goal_tolerance, **(config or {})}
-    )
-    todo = [
-        i for i in range(len(starts)) if not _reusable(folder / f"start_{i:04d}.json", starts[i])
-    ]
-    jobs = [(builder, method, i, starts[i], horizon, dt, goal_tolerance) for i in todo]
-    from tqdm.auto import tqdm
+    return run_methods(
+        builder,
+        [method],
+        starts,
+        out_dir,
+        horizon=horizon,
+        dt=dt,
+        goal_tolerance=goal_tolerance,
+        workers=workers,
+        progress=progress,
+        configs={method: config or {}},
+        executor=executor,
+    )[method]
 
-    bar = tqdm(total=len(jobs), desc=method, disable=not progress or not jobs, leave=False)
-    if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-            for index, rec in pool.map(_worker, jobs, chunksize=max(1, len(jobs) // (4 * workers))):
-                atomic_write_text(folder / f"start_{index:04d}.json", json.dumps(rec))
-                bar.update()
-    else:
-        for job in jobs:
-            index, rec = _worker(job)
-            atomic_write_text(folder / f"start_{index:04d}.json", json.dumps(rec))
-            bar.update()
-    bar.close()
-    return load_records(out_dir, method, len(starts))
+
+def run_methods(
+    builder: Callable[[str], tuple[Any, Any]],
+    methods: Sequence[str],
+    starts: np.ndarray,
+    out_dir: Path,
+    *,
+    horizon: float = 10.0,
+    dt: float = 0.1,
+    goal_tolerance: float = 0.05,
+    workers: int = 1,
+    progress: bool = True,
+    configs: dict[str, dict[str, Any]] | None = None,
+    executor: Executor | ExecutorOptions | None = None,
+) -> dict[str, list[dict[str, Any]]]:
+    """Run every method from every start as one job; records already in ``out_dir`` are
+    reused.
+
+    Parameters
+    ----------
+    builder : callable
+        ``builder(method) -> (system, controller)``; picklable unless the run is serial
+        (a module-level function, or a ``functools.partial`` of one).
+    methods : sequence of str
+    starts : array (N, n)
+        Initial states; record ``i`` of every method starts at ``starts[i]``.
+    out_dir : path
+        Records go to ``out_dir/<method>/start_<i>.json``, written atomically by this
+        process as the starts finish.
+    horizon, dt, goal_tolerance : float
+        T (s), Δt (s) and the success radius (m).
+    workers : int
+        Used when ``executor`` is None: local processes (1: this process).
+    progress : bool
+        One tqdm bar over every (method, start).
+    configs : dict of method -> JSON-able dict, or None
+        The layout, seed, horizon, a fingerprint of the trained run, ..., stored in
+        ``out_dir/<method>/config.json``; records made under another config are stale
+        and are deleted (with a warning) instead of being reused.
+    executor : Executor, ExecutorOptions or None
+        Runs the starts (``solvers.executors``); an Executor is left open, and its
+        ``retries`` counts the starts rerun after their worker died. The records are
+        the same on every executor.
+
+    Returns
+    -------
+    dict of method -> its records for starts 0..N-1.
+    """
+    configs = configs or {}
+    fixed = {"horizon": horizon, "dt": dt, "goal_tolerance": goal_tolerance}
+    jobs = []
+    for method in methods:
+        folder = Path(out_dir) / method
+        _drop_stale(folder, {**fixed, **configs.get(method, {})})
+        jobs += [
+            (builder, method, i, np.asarray(starts[i], dtype=float), horizon, dt, goal_tolerance)
+            for i in range(len(starts))
+            if not _reusable(folder / f"start_{i:04d}.json", starts[i])
+        ]
+    if executor is None and len(jobs) <= 1:
+        workers = 1  # one start: spawning a process would only add its start-up
+    if jobs:
+        total = len(methods) * len(starts)
+        with use_executor(executor, workers) as runner:
+            done = runner.map_unordered(
+                _worker,
+                jobs,
+                progress=progress,
+                desc="benchmark",
+                unit="start",
+                total=total,
+                initial=total - len(jobs),
+            )
+            for job, (index, rec) in done:
+                path = Path(out_dir) / jobs[job][1] / f"start_{index:04d}.json"
+                atomic_write_text(path, json.dumps(rec))
+    return {method: load_records(out_dir, method, len(starts)) for method in methods}
 
 
 def _reusable(path: Path, x0: np.ndarray) -> bool:
@@ -327,10 +398,16 @@ def write_figures(
     paths.append(save_figure(fig, out_dir / "trajectories.png"))
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    for r in rows:
+    plotted = [
+        r
+        for r in rows
+        if r["time_mean_s"] > 0 and np.isfinite([r["time_mean_s"], r["cost_mean_successful"]]).all()
+    ]  # a method with no successful start has no cost to place
+    for r in plotted:
         ax.scatter(r["time_mean_s"], r["cost_mean_successful"], s=30)
         ax.annotate(r["method"], (r["time_mean_s"], r["cost_mean_successful"]), fontsize=7)
-    ax.set_xscale("log")
+    if plotted:
+        ax.set_xscale("log")
     ax.set_xlabel("controller time per trajectory (s, log)")
     ax.set_ylabel("mean cost (successful starts)")
     ax.grid(alpha=0.3)

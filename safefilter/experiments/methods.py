@@ -28,13 +28,14 @@ from safefilter.systems.registry import make_system
 
 __all__ = [
     "ALL_METHODS",
+    "COMPILED_VARIANTS",
     "FILTER_VARIANTS",
-    "FUSED_VARIANTS",
     "PAPER_NAMES",
     "SUPERVISOR_SETTINGS",
     "available_methods",
     "build",
-    "fused_precision",
+    "compiled_precision",
+    "compiled_step_available",
     "learned_step",
     "run_fingerprint",
 ]
@@ -52,19 +53,21 @@ FILTER_VARIANTS = (
     "learned-cf-numpy",
     *SUPERVISED_FILTER_VARIANTS[1:],
 )
-FUSED_VARIANTS = ("learned-cf", "learned-paper")
-"""Rows whose closed-form step runs compiled (``learning.fused_filter.fuse``) when built."""
-FUSED_PRECISION = {"vehicle": "float32"}
+COMPILED_VARIANTS = ("learned-cf", "learned-paper")
+"""Rows whose closed-form step runs as generated C (``learning.export.compile_filter``)
+where casadi and a C compiler are available."""
+COMPILED_PRECISION = {"vehicle": "float32"}
 """The compiled step's arithmetic per system (float64 elsewhere). [choice] Measured with
-``python bench/fused_precision.py runs/SYSTEM-paper`` (2000 sampled states): on the vehicle
-float32 moves the next input by at most 1.7e-6 against numpy (float64: 3.5e-15), no guard
-decision differs; on the quadrotor-pendulum by up to 1.6e-2, on the quadrotor 1.0e-1 (the
-closed form divides by ‖∂h/∂u‖², small there), so they keep float64."""
+``python bench/compiled_step.py runs/SYSTEM-paper --points 10000`` (docs/deployment.md):
+on the vehicle float32 (every quantity a C float) moves the next input by at most 3.7e-6
+against numpy (float64: 5.9e-15), no guard decision differs; on the quadrotor-pendulum
+by up to 5.0e-2 with one guard decision differing (the closed form divides by
+‖∂h/∂u‖², small there), so the quadrotors keep float64."""
 
 
-def fused_precision(system_name: str) -> str:
-    """The compiled step's precision for ``system_name`` (FUSED_PRECISION, else float64)."""
-    return FUSED_PRECISION.get(system_name, "float64")
+def compiled_precision(system_name: str) -> str:
+    """The compiled step's precision for ``system_name`` (COMPILED_PRECISION, else float64)."""
+    return COMPILED_PRECISION.get(system_name, "float64")
 
 
 ALL_METHODS = (
@@ -207,10 +210,10 @@ def build(
             **guard_options(system, kind),
             **opts,
         )
-        if learned_step(method) == "fused":
-            from learning.fused_filter import fuse
+        if learned_step(method) == "compiled":
+            from learning.export import compile_filter
 
-            filt = fuse(filt, fused_precision(system_name))
+            filt = compile_filter(filt, precision=compiled_precision(system_name))
         # the filter itself (not its bound step): _record calls its reset() per start
         return system, (_supervise(system, filt, pol, run.dt) if sup else filt)
     if base == "nmpc":
@@ -225,16 +228,25 @@ def build(
 
 
 def learned_step(method: str) -> str | None:
-    """``"fused"`` where ``method`` runs the compiled step (a ``FUSED_VARIANTS`` row, the
-    extension built), ``"numpy"`` for the other learned rows, None for the rest."""
+    """``"compiled"`` where ``method`` runs the generated C step (a ``COMPILED_VARIANTS``
+    row, with casadi and a C compiler available), ``"numpy"`` for the other learned rows,
+    None for the rest."""
     base = method.removesuffix("+sup")
     if base not in FILTER_VARIANTS:
         return None
-    if base in FUSED_VARIANTS:
-        from learning.fused_filter import fused_available
-
-        return "fused" if fused_available() else "numpy"
+    if base in COMPILED_VARIANTS:
+        return "compiled" if compiled_step_available() else "numpy"
     return "numpy"
+
+
+def compiled_step_available() -> bool:
+    """True where ``learning.export.compile_filter`` can build a step: casadi is
+    installed and a C compiler is on PATH (``learning.export.c_compiler``)."""
+    try:
+        from learning.export import c_compiler
+    except ImportError:
+        return False
+    return c_compiler() is not None
 
 
 def available_methods(

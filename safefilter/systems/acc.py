@@ -12,12 +12,16 @@ Safety: keep the time headway, ``b = z − T_h v ≥ 0``. b has relative degree
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from solvers.exceptions import ProblemError
+
 from ..protocols import BarrierRows
+from ..sampled_data import SampledDataMargin
 from ..sets import Ball, Box
 
 __all__ = ["AdaptiveCruiseControl", "ACCBarrier"]
@@ -96,3 +100,57 @@ class ACCBarrier:
         dh_dx = np.array([[-1.0 + T * dfr / M - a * T, a], [0.0, 0.0]])
         dh_du = np.array([[-T / M], [-2.0 * u[0] / umax**2]])
         return BarrierRows(h, dh_dx, dh_du)
+
+    def sampled_data_margin(
+        self, gamma: float, input_rate: float, speeds: tuple[float, float] | None = None
+    ) -> SampledDataMargin:
+        """Bounds ``L`` (2, 3), ``R`` (3,) and ``H`` (2, 1) of ``safefilter.sampled_data``.
+
+        With z = (v, z, u), ``ψ_w = ḣ + γ₀ h`` for a linear γ(h) = γ₀ h and the input
+        rate w = u̇ held, and ``a(v) = ∂h_b/∂v = −1 + T_h F_r′(v)/M − α T_h``::
+
+            ∂ψ_b/∂v = (2 f₂ T_h/M)(u − F_r)/M − a F_r′/M − α + γ₀ a
+            ∂ψ_b/∂z = γ₀ α,                ∂ψ_b/∂u = (a − γ₀ T_h)/M
+            ∂ψ_U/∂u = −2(w + γ₀ u)/u_max²
+
+        bounded over ``speeds`` (m/s), |u| ≤ u_max and |w| ≤ ``input_rate``; the
+        rates are ``|v̇| ≤ (u_max + F_r)/M``, ``|ż| = |v_lead − v|`` and ``|u̇| ≤
+        input_rate`` (N/s); ``|∂h_b/∂u| = T_h/M`` and ``|∂h_U/∂u| ≤ 2/u_max``. The
+        bound holds while the loop stays in that region.
+
+        Parameters
+        ----------
+        gamma : float
+            γ₀ > 0 (1/s) of the filter's linear γ.
+        input_rate : float
+            The largest |u̇| (N/s) of the loop (its nominal and correction together).
+        speeds : (v_min, v_max) or None
+            The speeds the loop keeps to (m/s); None is the state box's [0, 30].
+        """
+        s = self.system
+        gamma, rate = float(gamma), float(input_rate)
+        if not (math.isfinite(gamma) and gamma > 0):
+            raise ProblemError(f"gamma must be a finite positive float (1/s), got {gamma!r}")
+        if not (math.isfinite(rate) and rate >= 0):
+            raise ProblemError(f"input_rate must be a finite float >= 0 (N/s), got {input_rate!r}")
+        box = s.state_box()
+        lo, hi = (float(box.lo[0]), float(box.hi[0])) if speeds is None else map(float, speeds)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
+            raise ProblemError(
+                f"speeds must be finite (v_min, v_max), 0 <= v_min <= v_max, got {speeds!r}"
+            )
+        T, M, a_gain, umax = s.headway, s.mass, self.alpha, s.max_force
+        fr_max = float(s.resistance(hi))  # F_r and F_r′ increase with v >= 0
+        dfr_max = s.f1 + 2.0 * s.f2 * hi
+        a_abs = max(abs(-1.0 + T * (s.f1 + 2.0 * s.f2 * v) / M - a_gain * T) for v in (lo, hi))
+        l_v = (2.0 * s.f2 * T / M) * (umax + fr_max) / M + a_abs * dfr_max / M + a_gain
+        l_v += gamma * a_abs
+        lipschitz = np.array(
+            [
+                [l_v, gamma * a_gain, (a_abs + gamma * T) / M],
+                [0.0, 0.0, 2.0 * (rate + gamma * umax) / umax**2],
+            ]
+        )
+        rates = np.array([(umax + fr_max) / M, max(abs(s.v_lead - lo), abs(s.v_lead - hi)), rate])
+        input_gradient = np.array([[T / M], [2.0 / umax]])  # sup |∂h/∂u| on |u| ≤ u_max
+        return SampledDataMargin(lipschitz=lipschitz, rates=rates, input_gradient=input_gradient)

@@ -49,6 +49,8 @@ def attitude_inputs(
     """
     g = float(system.gravity)
     phi, theta, psi = float(x[6]), float(x[7]), float(x[8])
+    if not (math.isfinite(phi) and math.isfinite(theta) and math.isfinite(psi)):
+        return np.full(4, math.nan)  # math.cos(±inf) raises; NaN says "no input here"
     tilt = max(math.cos(phi) * math.cos(theta), 0.5)
     u_f = (g + float(a[2])) / (g * tilt) - 1.0
     cp, sp = math.cos(psi), math.sin(psi)

@@ -46,15 +46,18 @@ class Vehicle:
     def dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """ẋ (..., 3) for x (..., 3), u (..., 2)."""
         if x.ndim == 1 and u.ndim == 1:  # the control-loop call: scalar math is 3x faster
-            sp, hd = float(u[0]), float(x[2])
-            return np.array(
-                [sp * math.cos(hd), sp * math.sin(hd), sp * math.tan(float(u[1])) / self.wheelbase]
-            )
+            sp, hd, steer = float(u[0]), float(x[2]), float(u[1])
+            if math.isfinite(hd) and math.isfinite(steer):  # math.cos(±inf) raises
+                return np.array(
+                    [sp * math.cos(hd), sp * math.sin(hd), sp * math.tan(steer) / self.wheelbase]
+                )
         psi = x[..., 2]
         v = u[..., 0]
-        return np.stack(
-            [v * np.cos(psi), v * np.sin(psi), v * np.tan(u[..., 1]) / self.wheelbase], axis=-1
-        )
+        with np.errstate(invalid="ignore"):  # NaN out for a non-finite angle: no warning
+            return np.stack(
+                [v * np.cos(psi), v * np.sin(psi), v * np.tan(u[..., 1]) / self.wheelbase],
+                axis=-1,
+            )
 
     def position(self, x: np.ndarray) -> np.ndarray:
         """(X, Y), (..., 2)."""
@@ -122,7 +125,8 @@ class VehicleBarrier:
         obs = self.vehicle.obstacles
         X, Y, psi = float(x[0]), float(x[1]), float(x[2])
         v, delta = float(u[0]), float(u[1])
-        c, s = math.cos(psi), math.sin(psi)
+        # math.cos(±inf) raises: a non-finite heading gives NaN rows instead
+        c, s = (math.cos(psi), math.sin(psi)) if math.isfinite(psi) else (math.nan, math.nan)
         a = self.alpha
         h, gx, gu = [], [], []
         # Scalar loop: M is small, and per-element numpy calls cost more than the math.
@@ -187,6 +191,8 @@ class VehicleGoToGoal:
         d2 = max(ex * ex + ey * ey, 1e-12)
         d = math.sqrt(d2)
         e_psi = math.atan2(ey, ex) - float(x[2])
+        if not math.isfinite(e_psi):  # math.cos(±inf) raises: NaN says "no input here"
+            return ex, ey, d2, d, math.nan, math.nan, math.tanh(self.k_d * d)
         return ex, ey, d2, d, math.cos(e_psi), math.sin(e_psi), math.tanh(self.k_d * d)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 Each solver file holds only its tight-tolerance settings (the defaults of
 several solvers stop at 1e-3 accuracy) and registers one ``QpsolversBackend``.
+Where the solver has a run-time limit of its own (``TIME_LIMIT_OPTIONS``) a
+``time_limit`` option (s) is passed to it under the solver's name for it.
 """
 
 from __future__ import annotations
@@ -17,6 +19,19 @@ from .._finalize import finalize
 from ..problem import ICBFProblem
 from ..registry import register
 from ..solution import ICBFSolution
+
+GIL_HOLDING = ("piqp", "proxqp")
+"""Solvers whose C++ core keeps the GIL while it runs (a waiting thread cannot wake)."""
+
+TIME_LIMIT_OPTIONS: dict[str, str] = {
+    "osqp": "time_limit",
+    "highs": "time_limit",
+    "clarabel": "time_limit",
+    "scs": "time_limit_secs",
+    "daqp": "time_limit",
+}
+"""Each solver's own run-time limit setting (seconds), as its installed version names it;
+quadprog, PIQP and ProxQP have none (``solvers.solve`` runs them in a worker thread)."""
 
 
 class QpsolversBackend:
@@ -41,10 +56,18 @@ class QpsolversBackend:
         self.settings = dict(settings)
         self.sparse = sparse
         self.dense_only = dense_only
+        self.native_time_limit = name in TIME_LIMIT_OPTIONS
+        # PIQP and ProxQP hold the GIL while they iterate: only a process can be abandoned
+        self.isolation = "process" if name in GIL_HOLDING else "thread"
 
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        """Solve ``problem``; ``sparse``, ``time_limit`` (s) and solver settings may be passed."""
+        options = dict(options)
         sparse = bool(options.pop("sparse", self.sparse)) and not self.dense_only
+        time_limit = options.pop("time_limit", None)
         settings = {**self.settings, **options}
+        if time_limit is not None and self.name in TIME_LIMIT_OPTIONS:
+            settings[TIME_LIMIT_OPTIONS[self.name]] = float(time_limit)
         mats = problem.matrices()
         # qpsolvers passes ±inf through to every solver it drives; omit an all-infinite box.
         lb = mats.lb if np.any(np.isfinite(mats.lb)) else None

@@ -6,7 +6,9 @@ import clarabel  # noqa: F401  (absent package: this back-end is not registered)
 
 from ._qpsolvers_base import register_qpsolvers
 
-SETTINGS = dict(tol_gap_abs=1e-8, tol_gap_rel=1e-8, tol_feas=1e-8)
-# 1e-10 stopped with InsufficientProgress on 29.7% of the study's slack QPs.
+SETTINGS = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
+# At 1e-8 Clarabel's answers on badly scaled rows were 1e-5 off the optimum (the honesty
+# rule then rejects them); at 1e-10 it stops with InsufficientProgress more often, which
+# is reported as solver-failed rather than as a wrong optimum.
 
 register_qpsolvers("clarabel", SETTINGS, sparse=True)

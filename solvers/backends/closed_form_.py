@@ -10,6 +10,7 @@ import numpy as np
 from .._finalize import finalize
 from ..closed_form import P_NORM_EPS, closed_form, closed_form_slack
 from ..exceptions import ProblemError
+from ..fallback import NULL_ROW_Q_TOL
 from ..problem import ICBFProblem
 from ..registry import register
 from ..solution import ICBFSolution
@@ -19,8 +20,11 @@ class ClosedFormBackend:
     """``v* = max(q,0)/‖p‖² · p`` (hard) or its slack form (soft)."""
 
     name = "closed_form"
+    native_time_limit = True
+    """A few floating-point operations: a ``time_limit`` option is accepted and needs no action."""
 
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        """Solve ``problem`` (one row, no finite bound) in closed form."""
         if not problem.closed_form_applies:
             raise ProblemError(
                 "solver 'closed_form' applies to one barrier row without finite bounds, "
@@ -36,7 +40,8 @@ class ClosedFormBackend:
         elif q <= 0:
             w = np.zeros(problem.m)
         elif pp <= P_NORM_EPS:
-            w = None
+            # p ≈ 0: v = 0 satisfies the row to tolerance unless q is beyond it (fallback.null_rows)
+            w = None if q > NULL_ROW_Q_TOL * (1.0 + abs(q)) else np.zeros(problem.m)
         else:
             v, too_large = closed_form(p, q, return_info=True)  # scaled where ‖p‖² overflows
             w = None if too_large else v

@@ -18,7 +18,9 @@ from ..problem import ICBFProblem
 from ..registry import register
 from ..solution import ICBFSolution
 
-SETTINGS: dict[str, Any] = dict(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10)
+SETTINGS: dict[str, Any] = dict(
+    solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8
+)
 
 MAX_MODELS = 32
 """How many compiled models (one per problem structure) the back-end keeps; beyond it
@@ -79,6 +81,8 @@ class CvxpyBackend:
     """
 
     name = "cvxpy"
+    native_time_limit = True
+    """``time_limit`` goes to Clarabel's own ``time_limit`` setting (seconds)."""
 
     def __init__(self, max_models: int = MAX_MODELS) -> None:
         if int(max_models) < 1:
@@ -97,11 +101,18 @@ class CvxpyBackend:
             self._models.move_to_end(key)
         return model
 
+    def reset(self) -> None:
+        """Drop every compiled model."""
+        self._models.clear()
+
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        """Solve ``problem``; ``time_limit`` (s) and cvxpy ``solve`` options may be passed."""
         settings = {**SETTINGS, **options}
         if settings.get("solver") != "CLARABEL":
-            settings.pop("tol_gap_abs", None)
-            settings.pop("tol_gap_rel", None)
+            for clarabel_only in ("tol_gap_abs", "tol_gap_rel", "tol_feas", "tol_ktratio"):
+                settings.pop(clarabel_only, None)
+            # only Clarabel is known here to take ``time_limit``; others ignore the limit
+            settings.pop("time_limit", None)
         model = self._model(problem)
         start = time.perf_counter()
         message = ""

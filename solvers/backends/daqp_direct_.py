@@ -62,12 +62,19 @@ class DAQPDirectBackend:
     """DAQP on the explicit matrices, without qpsolvers (buffers cached per structure)."""
 
     name = "daqp_direct"
+    native_time_limit = True
+    """DAQP's own ``time_limit`` setting (seconds) bounds the solve."""
 
     def __init__(self, settings: dict[str, Any] | None = None) -> None:
         self.settings = dict(SETTINGS if settings is None else settings)
         self._buffers: dict[tuple, _Buffers] = {}
 
+    def reset(self) -> None:
+        """Drop the cached buffers (DAQP itself keeps no state between calls)."""
+        self._buffers.clear()
+
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        """Solve ``problem``; ``time_limit`` (s) and DAQP settings may be passed as options."""
         settings = {**self.settings, **options} if options else self.settings
         buf = self._buffers.get(problem.structure)
         if buf is None:

@@ -3,7 +3,10 @@
 This is the control-loop fast path. Problems of the same ``structure`` (rows,
 input dimension, soft pattern, finite-bound pattern) share one OSQP workspace;
 each call writes the new ``p`` into the constraint matrix's fixed sparsity
-pattern, updates the bounds, and warm-starts from the previous solution.
+pattern, updates the bounds, and warm-starts from the previous solution. The
+warm start makes an answer depend (within OSQP's tolerance) on what was solved
+before; ``solvers.reset_solver_state()`` drops every workspace. A ``time_limit``
+option (s) becomes OSQP's own ``time_limit`` setting.
 
 OSQP form: ``min ½wᵀPw s.t. l ≤ A w ≤ u`` with
 ``A = [[p, E_soft], [I]]``, ``l = [q, lower, 0]``, ``u = [+∞, upper, +∞]``.
@@ -71,9 +74,11 @@ class OSQPWorkspace:
             np.concatenate([np.full(m, 2.0), np.full(ns, 2.0 * problem.slack_weight)])
         ).tocsc()
         inf = 1e30  # OSQP_INFTY
-        self._l = np.maximum(np.concatenate([problem.q, problem.lower, np.zeros(ns)]), -inf)
-        self._u = np.minimum(
-            np.concatenate([np.full(k, inf), problem.upper, np.full(ns, inf)]), inf
+        # Both sides clipped into [-OSQP_INFTY, OSQP_INFTY]: a finite bound beyond it (1e150)
+        # must not leave l > u, which OSQP rejects. Such a point fails the bound check after.
+        self._l = np.clip(np.concatenate([problem.q, problem.lower, np.zeros(ns)]), -inf, inf)
+        self._u = np.clip(
+            np.concatenate([np.full(k, inf), problem.upper, np.full(ns, inf)]), -inf, inf
         )
         self._k, self._m = k, m
         self.solver = osqp.OSQP()
@@ -82,6 +87,8 @@ class OSQPWorkspace:
         self._inaccurate = self.solver.constant("OSQP_SOLVED_INACCURATE")
         self._infinity = self.solver.constant("OSQP_INFTY")
         self._max_iter = self.solver.constant("OSQP_MAX_ITER_REACHED")
+        self._time_limit_reached = self.solver.constant("OSQP_TIME_LIMIT_REACHED")
+        self._time_limit = float(self.settings.get("time_limit", 0.0))
         # osqp>=1.0 wraps a compiled solver whose update / solve calls skip the
         # wrapper's per-call copies (~15 µs); use it where present.
         self._ext = getattr(self.solver, "_solver", None)
@@ -91,16 +98,28 @@ class OSQPWorkspace:
             self._ext = None
         self._fresh = True
 
-    def solve(self, problem: ICBFProblem) -> ICBFSolution:
-        """Update the workspace with ``problem``'s data and solve, warm-started."""
+    def solve(self, problem: ICBFProblem, time_limit: float | None = None) -> ICBFSolution:
+        """Update the workspace with ``problem``'s data and solve, warm-started.
+
+        ``time_limit`` (s; None or 0 for none) is OSQP's own run-time limit.
+        """
         k, m = self._k, self._m
         start = time.perf_counter()
+        limit = 0.0 if time_limit is None or time_limit == float("inf") else float(time_limit)
+        # Within 5% is close enough: a fresh limit on every call (the remaining time of the
+        # call's deadline) would otherwise cost a settings update per solve.
+        if (limit == 0.0) != (self._time_limit == 0.0) or abs(
+            limit - self._time_limit
+        ) > 0.05 * limit:
+            self.solver.update_settings(time_limit=limit)
+            self._time_limit = limit
         if not self._fresh:
             self._Ax[self._p_pos] = problem.p
-            self._l[:k] = problem.q
+            inf = self._infinity
+            self._l[:k] = np.clip(problem.q, -inf, inf)
             if problem.has_bounds:
-                self._l[k : k + m] = np.maximum(problem.lower, -self._infinity)
-                self._u[k : k + m] = np.minimum(problem.upper, self._infinity)
+                self._l[k : k + m] = np.clip(problem.lower, -inf, inf)
+                self._u[k : k + m] = np.clip(problem.upper, -inf, inf)
             px = None
             if problem.slack_weight != self.slack_weight:
                 px = np.concatenate(
@@ -127,6 +146,9 @@ class OSQPWorkspace:
         message = ""
         if status in (self._solved, self._inaccurate):
             w = x
+        elif status == self._time_limit_reached:
+            w = None
+            message = f"OSQP reached its time limit ({limit:.3g} s, {info.iter} iterations)"
         elif status == self._max_iter:
             # Not converged: the last iterate may be feasible but is not the optimum, so
             # it must not be reported as solved. The fallback is used instead.
@@ -145,6 +167,8 @@ class OSQPDirectBackend:
     """Registry entry: keeps a small cache of workspaces keyed by problem structure."""
 
     name = "osqp_direct"
+    native_time_limit = True
+    """``time_limit`` (s) becomes OSQP's own ``time_limit`` setting."""
 
     def __init__(self, settings: dict[str, Any] | None = None, max_workspaces: int = 64) -> None:
         self.settings = dict(SETTINGS if settings is None else settings)
@@ -169,13 +193,19 @@ class OSQPDirectBackend:
             self._workspaces.move_to_end(key)
         return ws
 
+    def reset(self) -> None:
+        """Drop every workspace, so the next solve of each structure starts cold."""
+        self._workspaces.clear()
+
     def solve(self, problem: ICBFProblem, **options: Any) -> ICBFSolution:
+        """Solve ``problem`` warm-started; ``time_limit`` (s) and OSQP settings may be passed."""
+        time_limit = options.pop("time_limit", None) if "time_limit" in options else None
         if options:
             settings, skey = {**self.settings, **options}, None
         else:
             settings, skey = self.settings, self._settings_key
         try:
-            return self.workspace(problem, settings, skey).solve(problem)
+            return self.workspace(problem, settings, skey).solve(problem, time_limit)
         except Exception as exc:  # a raising back-end is a failed solve, not a crash
             return finalize(
                 problem, None, self.name, 0.0, message=f"OSQP raised {type(exc).__name__}: {exc}"

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..exceptions import ProblemError
 from ..problem import ICBFProblem
+from ..registry import needs_relaxation
 from ..solution import ICBFSolution, Status
 from .configs import SolverConfig
 from .instances import InstanceSet
@@ -81,11 +82,15 @@ def silenced_c_stdout() -> Iterator[None]:
 
 
 def _solve(backend: Any, problem: ICBFProblem, options: dict[str, Any]) -> Any:
-    """``solvers.solve`` for a back-end object (the exact slack mode's two phases)."""
+    """``solvers.solve`` for a back-end object (the exact slack mode's two phases).
+
+    No time limit and no re-check of the back-end's answer: the study records
+    what the back-end itself does, raising and garbage included.
+    """
     if problem.n_soft == 0 or problem.slack_mode == "penalty":
         return backend.solve(problem, **options)
     first = backend.solve(problem.hardened, **options)
-    if getattr(first, "status", None) is not Status.INFEASIBLE:
+    if not isinstance(first, ICBFSolution) or not needs_relaxation(first, problem):
         return first
     return backend.solve(problem, **options)
 

@@ -30,7 +30,7 @@ from scipy.optimize import nnls
 
 from ..closed_form import P_NORM_EPS, closed_form_slack
 from ..exceptions import ProblemError
-from ..fallback import hard_feasible
+from ..fallback import NULL_ROW_Q_TOL, hard_feasible
 from ..problem import ICBFProblem, QPMatrices
 
 __all__ = [
@@ -202,7 +202,8 @@ def _closed_form_w(problem: ICBFProblem) -> np.ndarray | None:
     if q <= 0:
         return np.zeros(problem.m)
     if float(p @ p) <= P_NORM_EPS:
-        return None
+        # p ≈ 0: infeasible only beyond the null-row tolerance (solvers.fallback.null_rows)
+        return None if q > NULL_ROW_Q_TOL * (1.0 + abs(q)) else np.zeros(problem.m)
     return p * (q / float(p @ p))
 
 

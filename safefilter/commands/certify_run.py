@@ -1,0 +1,181 @@
+"""``safefilter verify RUN --certify``: the certificate of a learned run's ICBF.
+
+::
+
+    safefilter verify RUN_DIR --certify [--budget-s S] [--model-error EPS|auto]
+                              [--refine ROUNDS] [--accept] [--out DIR]
+
+Certifies h_θ with F_θ and the learned φ over the same padded box as the
+sampling report (``verification.certify_icbf``, docs/design.md §7.2) and writes
+``OUT/certificate/{certificate.json, report.html, counterexamples.npz}`` (OUT
+defaults to ``RUN_DIR/verification``). With ``--refine R`` the counterexamples and
+undecided cells train a copy of h_θ for R rounds (``learning.certified_refinement``);
+the best certified round whose held-out sign accuracy is at least the run's is
+written to ``OUT/certificate-refined/`` with its certificate. ``--accept`` then
+installs it as the run's barrier and keeps the old files as
+``models/barrier_before_refinement.{json,pt}``.
+
+A composition root: it imports ``learning`` and ``verification``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from typing import Any
+
+__all__ = ["certify_run"]
+
+
+def _model_error(args: argparse.Namespace, run: Any) -> tuple[float, str | None]:
+    if str(args.model_error).lower() == "auto":
+        from learning.model_error import held_out_model_error
+
+        me = held_out_model_error(run)
+        return me.epsilon, me.source
+    eps = float(args.model_error)
+    return eps, (None if eps == 0 else "given with --model-error")
+
+
+AXIS_NAMES = {
+    "vehicle": ("x (m)", "y (m)", "heading ψ (rad)", "speed v (m/s)", "steering δ (rad)"),
+    "double_integrator": ("x (m)", "y (m)", "ẋ (m/s)", "ẏ (m/s)", "a_x (m/s²)", "a_y (m/s²)"),
+}
+"""Axis labels with units of the report's figures, (x, u) of the built-in systems."""
+
+
+def _axis_names(system: Any, n: int, m: int) -> tuple[str, ...]:
+    names = AXIS_NAMES.get(str(system.name))
+    if names is not None and len(names) == n + m:
+        return names
+    return tuple([f"x{j}" for j in range(n)] + [f"u{j}" for j in range(m)])
+
+
+def certify_run(args: argparse.Namespace, run: Any) -> int:
+    """Certify (and optionally refine) the run's barrier; 0 on success, 2 on bad input."""
+    from learning.data import load_dataset
+    from learning.phi import LearnedPhi
+    from safefilter.cli import executor_options
+    from solvers.atomic_io import atomic_write_json
+    from solvers.exceptions import SafeFilterError
+    from verification import CertifySettings, certify_icbf, system_labels
+
+    from .verify import RunModels, _find, _three
+
+    system = run.system
+    phi = LearnedPhi(
+        run.policy, run.dynamics, run.gain, simple=bool(getattr(run.phi, "simple", False))
+    )
+    state_pad = args.state_pad if args.state_pad is not None else _find(run.config, "state_pad")
+    input_pad = args.input_pad if args.input_pad is not None else _find(run.config, "input_pad")
+    xb = system.state_box().padded(0.1 if state_pad is None else float(state_pad))
+    ub = system.input_set.bounding_box().padded(0.2 if input_pad is None else float(input_pad))
+    v_max = args.v_max if args.v_max is not None else _find(run.config, "barrier_v_max")
+    v_max = 1.0 if v_max is None else float(v_max)
+    out = args.out or (args.run_dir / "verification")
+    try:
+        eps, source = _model_error(args, run)
+        settings = CertifySettings(
+            max_cells=args.max_cells,
+            seed=args.seed,
+            progress=not args.no_progress,
+            names=_axis_names(system, len(xb.lo), len(ub.lo)),
+        )
+    except (SafeFilterError, ValueError) as err:
+        print(f"safefilter verify --certify: {err}", file=sys.stderr)
+        return 2
+    labels = system_labels(system)
+    executor = None if args.executor == "serial" else executor_options(args)
+
+    def certify(h: Any) -> Any:
+        return certify_icbf(
+            h,
+            run.dynamics,
+            phi,
+            (xb.lo, xb.hi),
+            (ub.lo, ub.hi),
+            gamma=run.gamma,
+            v_max=v_max,
+            safe=labels,
+            model_error=eps,
+            budget_s=args.budget_s,
+            settings=settings,
+            model_error_source=source,
+            executor=executor,
+            # the run's barrier is rebuilt from its folder; a refined one is shipped as it is
+            source=RunModels(args.run_dir, share_dynamics=False) if h is run.barrier else None,
+        )
+
+    t0 = time.perf_counter()
+    try:
+        cert = certify(run.barrier)
+    except SafeFilterError as err:
+        print(f"safefilter verify --certify: {err}", file=sys.stderr)
+        return 2
+    paths = cert.write(out / "certificate")
+    seconds = time.perf_counter() - t0
+    print(f"safefilter verify {args.run_dir} --certify ({system.name}): {seconds:.1f} s")
+    print(cert.summary())
+    print(f"wrote {paths['json']}, {paths['html']}")
+    if args.refine <= 0:
+        if args.accept:
+            print("safefilter verify: --accept needs --refine", file=sys.stderr)
+            return 2
+        return 0
+    from learning.certified_refinement import certified_refinement
+    from learning.checkpoints import save_network
+
+    try:
+        d = load_dataset(args.run_dir / "data" / "D_h.npz")
+        t = load_dataset(args.run_dir / "data" / "D_h_test.npz")
+    except SafeFilterError as err:
+        print(f"safefilter verify --refine: {err}", file=sys.stderr)
+        return 2
+    data = (d["states"], d["inputs"], d["safe"].astype(bool))
+    test = (t["states"], t["inputs"], t["safe"].astype(bool))
+    barrier_eps = _find(run.config, "barrier_eps")
+    weights = _find(run.config, "barrier_weights")
+    res = certified_refinement(
+        run.barrier,
+        run.dynamics,
+        phi,
+        certify,
+        labels,
+        data,
+        test,
+        rounds=args.refine,
+        steps=args.refine_steps,
+        gamma=run.gamma,
+        v_max=v_max,
+        eps=0.01 if barrier_eps is None else float(barrier_eps),
+        weights=(1.0, 1.0, 1.0) if weights is None else _three(weights),
+        seed=args.seed,
+        log=print,
+        initial=cert,
+    )
+    rdir = out / "certificate-refined"
+    res.certificate.write(rdir)
+    save_network(
+        res.barrier,
+        rdir / "barrier",
+        info={"refined_from": str(args.run_dir), "best_round": res.best_round},
+    )
+    atomic_write_json(
+        rdir / "refinement.json", {"best_round": res.best_round, "history": res.history}
+    )
+    print(f"kept round {res.best_round}: {res.certificate.verdict()}; wrote {rdir}")
+    if args.accept:
+        if res.best_round == 0:
+            print("--accept: no round improved on the run's barrier; the run is unchanged")
+            return 0
+        models = args.run_dir / "models"
+        for suffix in (".json", ".pt"):
+            shutil.copy2(models / f"barrier{suffix}", models / f"barrier_before_refinement{suffix}")
+            shutil.copy2(rdir / f"barrier{suffix}", models / f"barrier{suffix}")
+        print(
+            f"--accept: installed the refined barrier in {models} "
+            "(the old one: barrier_before_refinement.*)"
+        )
+    return 0

@@ -1,0 +1,231 @@
+"""``certify_icbf``: certified cells hold no violation (dense samples), falsified cells hold a
+real one, and an analytic barrier's certificate agrees with its closed-form analysis."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from helpers import mlp  # noqa: E402
+
+from safefilter.torch_models import icbf_pq_torch  # noqa: E402
+from solvers.exceptions import ProblemError  # noqa: E402
+from verification import Certificate, CertifySettings, certify_icbf  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+K_GAIN, GAMMA = 2.0, 1.0
+BOX = ([-1.5], [1.5])
+
+
+def disc_h(x, u):
+    """h = 1 − x² − u² (h ≥ 0 safe) for ẋ = u, u̇ = −K u + v."""
+    return 1 - x[:, 0] ** 2 - u[:, 0] ** 2
+
+
+def integrator(x, u):
+    return u * 1.0
+
+
+def damping(x, u):
+    return -K_GAIN * u
+
+
+def disc_margin(x: np.ndarray, u: np.ndarray, v_max: float) -> np.ndarray:
+    """Closed form: p = −2u, q = 2xu − 2K u² − γ(1 − x² − u²); margin v_max|p| − q."""
+    q = 2 * x * u - 2 * K_GAIN * u**2 - GAMMA * (1 - x**2 - u**2)
+    return v_max * np.abs(2 * u) - q
+
+
+def _settings(**kw) -> CertifySettings:
+    return CertifySettings(**({"initial_cells": 256, "max_splits": 14, "progress": False} | kw))
+
+
+def _disc(**kwargs) -> Certificate:
+    """The disc barrier's certificate over BOX × BOX (γ = GAMMA unless given)."""
+    options = {"gamma": GAMMA, "budget_s": 60, "settings": _settings()} | kwargs
+    return certify_icbf(disc_h, integrator, damping, BOX, BOX, **options)
+
+
+def _dense(cert: Certificate, status: str, count: int, seed: int) -> np.ndarray:
+    cells = cert.cells[cert.status == status]
+    rng = np.random.default_rng(seed)
+    k = rng.integers(0, len(cells), count)
+    r = rng.random((count, cells.shape[-1]))
+    return cells[k, 0] + r * (cells[k, 1] - cells[k, 0])
+
+
+def test_analytic_disc_barrier_is_certified_where_its_closed_form_holds() -> None:
+    """With v_max = 1 the condition holds on all of S: 2xu − 2Ku² − γh ≤ 2|u|(|x| − K|u|)
+    ≤ 2|u| on S. The certificate finds no counterexample and leaves only the cells at
+    the two tangency points (x, u) = (±1, 0), where the margin is 0, undecided."""
+    cert = _disc(
+        gamma=GAMMA,
+        v_max=1.0,
+        budget_s=60,
+        settings=_settings(),
+    )
+    assert cert.falsified_fraction == 0.0 and len(cert.counterexamples) == 0
+    assert cert.certified_fraction > 0.995
+    und = cert.cells[cert.status == "undecided"]
+    centres = (und[:, 0] + und[:, 1]) / 2
+    assert np.all(np.min(np.abs(np.abs(centres[:, 0]) - 1), axis=0) < 0.1)
+    assert np.all(np.abs(centres[:, 1]) < 0.1)
+    # outside cells: h < 0 on the whole cell, checked at their corners' nearest point to 0
+    out = cert.cells[cert.status == "outside"]
+    nearest = np.clip(0.0, out[:, 0], out[:, 1])
+    assert np.all(1 - (nearest**2).sum(-1) < 0)
+
+
+def test_planted_violation_certified_cells_hold_none_of_a_million_dense_samples() -> None:
+    """v_max = 0.2 plants violations (the closed form is negative near u ≈ ±0.3, x ≈ 1):
+    10⁶ points drawn inside the certified cells all satisfy the closed form where h ≥ 0,
+    and every counterexample violates it."""
+    v_max = 0.2
+    cert = _disc(
+        gamma=GAMMA,
+        v_max=v_max,
+        budget_s=60,
+        settings=_settings(),
+    )
+    assert len(cert.counterexamples) > 0 and cert.falsified_fraction > 0
+    z = _dense(cert, "certified", 1_000_000, seed=0)
+    h = 1 - z[:, 0] ** 2 - z[:, 1] ** 2
+    margin = disc_margin(z[:, 0], z[:, 1], v_max)
+    assert int(((h >= 0) & (margin < 0)).sum()) == 0
+    c = cert.counterexamples
+    assert np.all(1 - c[:, 0] ** 2 - c[:, 1] ** 2 >= 0)
+    assert np.all(disc_margin(c[:, 0], c[:, 1], v_max) < 0)
+    total = cert.certified_fraction + cert.falsified_fraction + cert.undecided_fraction
+    assert total == pytest.approx(1.0, abs=1e-12)
+    assert cert.volume.sum() == pytest.approx(1.0, abs=1e-12)
+
+
+def test_relu_network_barrier_certified_cells_are_sound() -> None:
+    """A random ReLU network h(x, u) with an analytic F and law: no point of 10⁶ dense samples
+    in the certified cells violates the bounded condition where h ≥ 0 (computed by autograd,
+    the filter's own path)."""
+    net = mlp([3, 24, 24, 1], torch.nn.ReLU, seed=3)
+
+    def h(x, u):
+        return 0.5 - net(torch.cat([x, u], -1))[:, 0].abs()
+
+    def F(x, u):
+        return torch.stack([x[:, 1], u[:, 0] - 0.5 * x[:, 1]], -1)
+
+    v_max = 0.5
+    cert = certify_icbf(
+        h,
+        F,
+        damping,
+        ([-1, -1], [1, 1]),
+        ([-1], [1]),
+        gamma=2.0,
+        v_max=v_max,
+        budget_s=60,
+        settings=_settings(initial_cells=512, max_splits=12, max_cells=40_000),
+    )
+    assert cert.certified_fraction > 0.2
+    z = torch.as_tensor(_dense(cert, "certified", 1_000_000, seed=1))
+    worst = 0
+    for part in torch.split(z, 200_000):
+        hv, p, q = icbf_pq_torch(h, F, damping, part[:, :2], part[:, 2:], 2.0)
+        worst += int(((hv >= 0) & (v_max * p.norm(dim=-1) - q < 0)).sum())
+    assert worst == 0
+
+
+def test_model_error_shrinks_the_certified_set_and_is_stated() -> None:
+    kw = dict(gamma=GAMMA, v_max=1.0, budget_s=60, settings=_settings(max_splits=10))
+    exact = _disc(**kw)
+    robust = _disc(model_error=0.5, model_error_source="a test", **kw)
+    assert robust.certified_fraction < exact.certified_fraction
+    # a robust counterexample violates the condition for some dynamics within 0.5 of F
+    c = robust.counterexamples
+    if len(c):
+        slack = 0.5 * np.abs(2 * c[:, 0])  # ε‖∂h/∂x‖
+        assert np.all(disc_margin(c[:, 0], c[:, 1], 1.0) - slack < 0)
+    assert "within 0.5 of F" in robust.statement and "a test" in " ".join(robust.assumptions)
+
+
+def test_write_gives_json_with_every_cell_and_an_html_report(tmp_path) -> None:
+    cert = _disc(
+        v_max=0.2,
+        budget_s=30,
+        settings=_settings(max_splits=6, names=("x (m)", "u (m/s)")),
+    )
+    paths = cert.write(tmp_path)
+    data = json.loads(paths["json"].read_text())
+    assert len(data["cells"]) == len(cert.cells)
+    assert (
+        data["verdict"] == cert.verdict() and data["statuses"][data["cells"][0][0]] in cert.status
+    )
+    assert data["fractions"]["certified"] == pytest.approx(cert.certified_fraction)
+    text = paths["html"].read_text()
+    assert cert.verdict() in text.replace("&#x27;", "'") and "x (m)" in text
+    assert np.load(paths["counterexamples"])["points"].shape == cert.counterexamples.shape
+
+
+def test_budget_leaves_the_rest_undecided() -> None:
+    cert = _disc(
+        v_max=1.0,
+        budget_s=60,
+        settings=_settings(initial_cells=64, batch=16, max_cells=32),
+    )
+    assert cert.out_of_budget and cert.cells_bounded == 32
+    assert cert.volume.sum() == pytest.approx(1.0, abs=1e-12)
+    assert cert.undecided_fraction > 0
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"x_box": ([1.0], [0.0])}, "x_box"),
+        ({"u_box": ([0.0, 1.0], [1.0])}, "u_box"),
+        ({"v_max": -1.0}, "v_max"),
+        ({"model_error": float("nan")}, "model_error"),
+        ({"budget_s": 0.0}, "budget_s"),
+    ],
+)
+def test_bad_arguments_are_named(kwargs, match) -> None:
+    args = {"x_box": BOX, "u_box": BOX} | kwargs
+    x_box, u_box = args.pop("x_box"), args.pop("u_box")
+    with pytest.raises(ProblemError, match=match):
+        certify_icbf(disc_h, integrator, damping, x_box, u_box, settings=_settings(), **args)
+
+
+def test_status_at_finds_the_cell_of_each_point() -> None:
+    cert = _disc(
+        v_max=1.0,
+        budget_s=30,
+        settings=_settings(max_splits=6),
+    )
+    x = np.array([[0.0], [1.45], [3.0]])
+    u = np.array([[0.0], [1.45], [0.0]])
+    got = cert.status_at(x, u)
+    assert got[0] == "certified" and got[1] == "outside" and got[2] == "outside-domain"
+
+
+def test_cells_and_statuses_are_the_same_on_local_workers() -> None:
+    """Each cell's fate depends on the cell alone (its falsification points are a hash of its
+    corners), so two worker processes give the serial certificate when no budget binds."""
+    from solvers.executors import ExecutorOptions
+
+    kw = dict(gamma=GAMMA, v_max=0.2, budget_s=120, settings=_settings(max_splits=8, batch=64))
+    serial = _disc(**kw)
+    local = _disc(
+        executor=ExecutorOptions(kind="local", workers=2),
+        **kw,
+    )
+    assert not serial.out_of_budget and not local.out_of_budget
+
+    def key(c: Certificate) -> list:
+        return sorted(zip(map(tuple, c.cells.reshape(len(c.cells), -1).tolist()), c.status))
+
+    assert key(serial) == key(local)
+    a = serial.counterexamples[np.lexsort(serial.counterexamples.T)]
+    b = local.counterexamples[np.lexsort(local.counterexamples.T)]
+    np.testing.assert_array_equal(a, b)

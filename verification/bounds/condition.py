@@ -1,0 +1,204 @@
+"""Sound bounds of the ICBF quantities over boxes of X × U (docs/design.md §7.2).
+
+For each box ``B = [lo, hi] ⊂ R^{n+m}`` (a cell of X × U) ``bound_icbf`` returns
+enclosures, valid at every point of B, of::
+
+    h(x, u),   a = ∂h/∂x (n),   p = ∂h/∂u (m),   F(x, u) (n),   φ(x, u) (m),   γ(h),
+    q = −(a·F + p·φ + γ(h)),    and with model error ε:   q_ε = q + ε ‖a‖₂
+
+(q_ε is the worst case of ``−a·(F + δ) − …`` over ‖δ‖₂ ≤ ε). Values come from
+interval propagation (``Jet``), tightened by the mean-value form where the
+Jacobian is known: ``y(B) ⊂ [y(c)] + [J](B)·(B − c)`` with c the box centre and
+``[y(c)]`` itself an enclosure computed on the degenerate box [c, c]. So the
+bounds hold for the real-valued functions the torch code defines (weights taken
+exactly, float64 interval arithmetic rounded outward), not for one rounding of
+them.
+
+``norm_bounds`` gives ``min ‖p‖₂`` and ``max ‖a‖₂`` over the enclosures.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from solvers.exceptions import ProblemError
+
+from . import intervals as iv
+from .jet import Jet, UnsupportedOperation
+from .rules import register_rules
+
+__all__ = ["CellBounds", "bound_icbf", "float64_copy", "idot"]
+
+Pair = tuple[torch.Tensor, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class CellBounds:
+    """Enclosures over N boxes; each field is ``(lo, hi)`` with the shape given.
+
+    Attributes
+    ----------
+    h : (N,)
+    dh_dx : (N, n)
+    p : (N, m)
+        ∂h/∂u.
+    F : (N, n)
+    phi : (N, m)
+    gamma_h : (N,)
+    q : (N,)
+        Including the model-error term ε‖∂h/∂x‖ in its upper end.
+    p_norm_min : tensor (N,)
+        A lower bound of ‖p‖₂ over the box.
+    dh_dx_norm_max : tensor (N,)
+        An upper bound of ‖∂h/∂x‖₂ over the box.
+    """
+
+    h: Pair
+    dh_dx: Pair
+    p: Pair
+    F: Pair
+    phi: Pair
+    gamma_h: Pair
+    q: Pair
+    p_norm_min: torch.Tensor
+    dh_dx_norm_max: torch.Tensor
+
+
+def float64_copy(fn: Any) -> Any:
+    """A float64 deep copy of a torch module (a plain function is returned as it is: its
+    constants are converted when the bound rules meet them)."""
+    if isinstance(fn, torch.nn.Module):
+        return copy.deepcopy(fn).double().eval()
+    return fn
+
+
+def idot(alo: torch.Tensor, ahi: torch.Tensor, blo: torch.Tensor, bhi: torch.Tensor) -> Pair:
+    """Σ_i [a_i]·[b_i] over the last axis, widened for the rounding of the sum."""
+    plo, phi = iv.imul(alo, ahi, blo, bhi)
+    k = plo.shape[-1]
+    mag = torch.maximum(plo.abs(), phi.abs()).sum(-1)
+    return iv.widen_by(plo.sum(-1), phi.sum(-1), 2 * iv.gamma_k(k + 2) * mag)
+
+
+def _scalar(y: Any, n_boxes: int, name: str) -> Jet:
+    if not isinstance(y, Jet):
+        raise UnsupportedOperation(
+            f"{name} did not return a bounded value (it returned {type(y).__name__}): it must "
+            "compute its output from its inputs with torch operations"
+        )
+    if y.lo.dim() == 2 and y.lo.shape[1] == 1:
+        y = y[:, 0]
+    if tuple(y.lo.shape) != (n_boxes,):
+        raise ProblemError(f"{name} must return shape (N,), got {tuple(y.lo.shape)}")
+    return y
+
+
+def _rows(y: Any, n_boxes: int, width: int, name: str) -> Jet:
+    if not isinstance(y, Jet):
+        raise UnsupportedOperation(f"{name} did not return a bounded value")
+    if tuple(y.lo.shape) != (n_boxes, width):
+        raise ProblemError(f"{name} must return shape (N, {width}), got {tuple(y.lo.shape)}")
+    return y
+
+
+def _mean_value(y: Jet, centre_value: Jet, lo: torch.Tensor, hi: torch.Tensor, c: Any) -> Pair:
+    """[y(c)] + [J]·[B − c], intersected with y's own enclosure."""
+    if y.jlo is None or y.jhi is None:
+        return y.lo, y.hi
+    dlo, dhi = iv.widen(lo - c, hi - c)
+    shape = (1,) * (y.jlo.dim() - 2) + tuple(dlo.shape[-1:])
+    dl = dlo.reshape(dlo.shape[:1] + shape)
+    dh = dhi.reshape(dhi.shape[:1] + shape)
+    slo, shi = idot(y.jlo, y.jhi, dl, dh)
+    mlo, mhi = iv.widen(centre_value.lo + slo, centre_value.hi + shi)
+    return torch.maximum(y.lo, mlo), torch.minimum(y.hi, mhi)
+
+
+def _gamma_bounds(gamma: Any, h: Pair) -> Pair:
+    """γ([h]) for a class-K γ: a float γ₀ (γ₀·h) or an increasing callable on tensors."""
+    if callable(gamma):
+        with torch.no_grad():
+            lo = torch.as_tensor(gamma(h[0]), dtype=torch.float64)
+            hi = torch.as_tensor(gamma(h[1]), dtype=torch.float64)
+        return iv.widen(lo, hi)
+    g = float(gamma)
+    if not g >= 0:
+        raise ProblemError(f"gamma must be a nonnegative float or a class-K callable, got {gamma}")
+    return iv.widen(g * h[0], g * h[1])
+
+
+def bound_icbf(
+    h: Callable[[Any, Any], Any],
+    F: Callable[[Any, Any], Any],
+    phi: Callable[[Any, Any], Any],
+    boxes: torch.Tensor,
+    n: int,
+    gamma: Any = 1.0,
+    model_error: float = 0.0,
+) -> CellBounds:
+    """Enclosures of h, ∂h/∂x, p, F, φ, γ(h), q over the boxes.
+
+    Parameters
+    ----------
+    h, F, phi : torch callables on batches
+        ``h(x (N,n), u (N,m)) -> (N,)`` (h ≥ 0 safe), ``F -> (N, n)`` (state units / s),
+        ``phi -> (N, m)`` (input units / s); float64 copies (``float64_copy``).
+    boxes : float64 tensor (N, 2, n + m)
+        ``boxes[:, 0]`` the lower and ``boxes[:, 1]`` the upper corners.
+    n : int
+        State dimension; the rest of each box is u.
+    gamma : float or callable
+        The class-K function γ.
+    model_error : float
+        ε ≥ 0 (state units / s): the certificate covers every dynamics within ε of F.
+    """
+    register_rules()
+    boxes = boxes.to(torch.float64)
+    n_boxes, _, d = boxes.shape
+    m = d - n
+    lo, hi = boxes[:, 0], boxes[:, 1]
+    c = (lo + hi) / 2
+    x = Jet.variables(lo[:, :n], hi[:, :n], 0, d)
+    u = Jet.variables(lo[:, n:], hi[:, n:], n, d)
+    Jet.with_radius([x, u], d)
+    xc, uc = Jet(c[:, :n], c[:, :n]), Jet(c[:, n:], c[:, n:])
+    with torch.no_grad():
+        hj = _scalar(h(x, u), n_boxes, "h(x, u)")
+        h_c = _scalar(h(xc, uc), n_boxes, "h(x, u)")
+        Fj = _rows(F(x, u), n_boxes, n, "F(x, u)")
+        F_c = _rows(F(xc, uc), n_boxes, n, "F(x, u)")
+        phij = _rows(phi(x, u), n_boxes, m, "phi(x, u)")
+        phi_c = _rows(phi(xc, uc), n_boxes, m, "phi(x, u)") if phij.jlo is not None else phij
+    if hj.jlo is None or hj.jhi is None:
+        raise UnsupportedOperation("h(x, u): its Jacobian was not propagated")
+    h_b = _mean_value(hj, h_c, lo, hi, c)
+    F_b = _mean_value(Fj, F_c, lo, hi, c)
+    phi_b = _mean_value(phij, phi_c, lo, hi, c)
+    a = (hj.jlo[:, :n], hj.jhi[:, :n])
+    p = (hj.jlo[:, n:], hj.jhi[:, n:])
+    g = _gamma_bounds(gamma, h_b)
+    aF = idot(a[0], a[1], F_b[0], F_b[1])
+    pphi = idot(p[0], p[1], phi_b[0], phi_b[1])
+    s_lo, s_hi = iv.widen(aF[0] + pphi[0] + g[0], aF[1] + pphi[1] + g[1])
+    q_lo, q_hi = -s_hi, -s_lo
+    a_norm = torch.sqrt((iv.magnitude(*a) ** 2).sum(-1)) * (1 + 8 * iv.UNIT_ROUNDOFF)
+    p_norm = torch.sqrt((iv.mignitude(*p) ** 2).sum(-1)) * (1 - 8 * iv.UNIT_ROUNDOFF)
+    if model_error:
+        q_hi = q_hi + float(model_error) * a_norm
+        q_lo, q_hi = iv.widen(q_lo, q_hi)
+    return CellBounds(
+        h=h_b,
+        dh_dx=a,
+        p=p,
+        F=F_b,
+        phi=phi_b,
+        gamma_h=g,
+        q=(q_lo, q_hi),
+        p_norm_min=p_norm,
+        dh_dx_norm_max=a_norm,
+    )
