@@ -173,9 +173,16 @@ def _fallback(
     message: str,
 ) -> ICBFSolution:
     v = fallback_v(problem)
+    slack = problem.minimal_slack(v)
+    if not np.all(np.isfinite(slack)):
+        # pᵀv overflowed (‖p‖ near the largest float): the slack is beyond float64
+        big = np.finfo(float).max
+        slack = np.nan_to_num(slack, nan=big, posinf=big)
+        note = "the soft rows' slack overflows float64 and is capped at the largest float"
+        message = f"{message}; {note}" if message else note
     sol = ICBFSolution(
         v=v,
-        slack=problem.minimal_slack(v),
+        slack=slack,
         status=status,
         active=(),
         solver=solver,

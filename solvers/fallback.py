@@ -101,12 +101,16 @@ def _margin(p: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray) 
     m = p.shape[1]
     weight = 1.0 + np.abs(q)
     pinf = np.abs(p).max(axis=1)
-    sigma = max(1.0, float(np.max(np.abs(q) / pinf)))
-    ps = p * sigma
-    row_scale = np.maximum(np.abs(ps).max(axis=1), weight)
-    # variables (u, t): −σp_iᵀu + w_i t ≤ −q_i, each row divided by its largest entry
-    A = np.hstack([-ps, weight[:, None]]) / row_scale[:, None]
-    b = -q / row_scale
+    with np.errstate(over="ignore"):
+        sigma = max(1.0, float(np.max(np.maximum(q, 0.0) / pinf)))
+    if not np.isfinite(sigma):
+        return -np.inf  # a row needs ‖v‖ ≥ q_i/‖p_i‖ beyond the largest float: no finite v
+    # variables (u, t): −σp_iᵀu + w_i t ≤ −q_i, divided by σ·max(‖p_i‖∞, w_i/σ) so that
+    # every entry is at most 1 in magnitude and nothing overflows
+    w_s = weight / sigma
+    denom = np.maximum(pinf, w_s)
+    A = np.hstack([-p / denom[:, None], (w_s / denom)[:, None]])
+    b = -(q / sigma) / denom
     bounds = [
         (None if not np.isfinite(lo) else lo / sigma, None if not np.isfinite(hi) else hi / sigma)
         for lo, hi in zip(lower.tolist(), upper.tolist())

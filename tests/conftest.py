@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 import solvers
+
+# The property tests draw the same examples on every run, so the suite passes or fails
+# on the code alone; `make fuzz` is the place for fresh random cases at scale.
+settings.register_profile("deterministic", derandomize=True)
+settings.load_profile("deterministic")
 
 QP_BACKENDS = [s for s in solvers.available_solvers() if s != "closed_form"]
 
