@@ -1,4 +1,9 @@
-"""Sampling-based verification of ICBFs with Lipschitz-certified coverage and reports.
+"""Verification of ICBFs: sampling checks with reports, and certificates from sound bounds.
+
+``certify_icbf(h, F, phi, x_box, u_box, gamma=, v_max=, model_error=, budget_s=)`` proves
+the bounded ICBF condition cell by cell over X × U, by interval and derivative bound
+propagation through the torch code (``verification.bounds``) and branch-and-bound, or
+finds counterexamples (docs/design.md §7.2).
 
 ``verify_icbf(h, F, phi, x_box, u_box, settings=VerifySettings(...), safe=labels)``
 checks, at every point of a grid or a Sobol' sample of a box of X × U (batched in

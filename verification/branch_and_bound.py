@@ -353,46 +353,48 @@ def certify_icbf(
     def volume(b: torch.Tensor) -> torch.Tensor:
         return ((b[:, 1] - b[:, 0]) / span).prod(-1)
 
-    while len(frontier):
-        if time.perf_counter() - t0 > budget_s or bounded >= s.max_cells:
-            out_of_budget = True
-            break
-        order = torch.argsort(volume(frontier), descending=True)
-        frontier, depth = frontier[order], depth[order]
-        per_round = s.batch * (1 if runner is None else max(1, runner_workers(runner)))
-        take = min(per_round, len(frontier), s.max_cells - bounded)
-        cells, cdepth = frontier[:take], depth[:take]
-        frontier, depth = frontier[take:], depth[take:]
-        bounded += take
-        if runner is None:
-            status, found = classify_cells(models, cells, rule, int(s.seed))
-        else:
-            status, found = _classify_on(runner, recipe, cells, rule, int(s.seed), dev)
-        if len(found):
-            cex.append(found)
-        open_ = status == UNDECIDED
-        floor = open_ & (cdepth >= s.max_splits)
-        final = ~open_ | floor
-        done_boxes.append(cells[final])
-        done_status.append(status[final])
-        decided_volume += float(volume(cells[final & (status != UNDECIDED)]).sum())
+    try:
+        while len(frontier):
+            if time.perf_counter() - t0 > budget_s or bounded >= s.max_cells:
+                out_of_budget = True
+                break
+            order = torch.argsort(volume(frontier), descending=True)
+            frontier, depth = frontier[order], depth[order]
+            per_round = s.batch * (1 if runner is None else max(1, runner_workers(runner)))
+            take = min(per_round, len(frontier), s.max_cells - bounded)
+            cells, cdepth = frontier[:take], depth[:take]
+            frontier, depth = frontier[take:], depth[take:]
+            bounded += take
+            if runner is None:
+                status, found = classify_cells(models, cells, rule, int(s.seed))
+            else:
+                status, found = _classify_on(runner, recipe, cells, rule, int(s.seed), dev)
+            if len(found):
+                cex.append(found)
+            open_ = status == UNDECIDED
+            floor = open_ & (cdepth >= s.max_splits)
+            final = ~open_ | floor
+            done_boxes.append(cells[final])
+            done_status.append(status[final])
+            decided_volume += float(volume(cells[final & (status != UNDECIDED)]).sum())
+            if bar is not None:
+                bar.n = min(100.0, 100.0 * decided_volume)
+                bar.refresh()
+            split = open_ & ~floor
+            if bool(split.any()):
+                sc, sd = cells[split], cdepth[split]
+                dim = ((sc[:, 1] - sc[:, 0]) / span).argmax(-1)
+                rows = torch.arange(len(sc), device=dev)
+                mid = (sc[rows, 0, dim] + sc[rows, 1, dim]) / 2
+                left, right = sc.clone(), sc.clone()
+                left[rows, 1, dim] = mid
+                right[rows, 0, dim] = mid
+                frontier = torch.cat([frontier, left, right])
+                depth = torch.cat([depth, sd + 1, sd + 1])
         if bar is not None:
-            bar.n = min(100.0, 100.0 * decided_volume)
-            bar.refresh()
-        split = open_ & ~floor
-        if bool(split.any()):
-            sc, sd = cells[split], cdepth[split]
-            dim = ((sc[:, 1] - sc[:, 0]) / span).argmax(-1)
-            rows = torch.arange(len(sc), device=dev)
-            mid = (sc[rows, 0, dim] + sc[rows, 1, dim]) / 2
-            left, right = sc.clone(), sc.clone()
-            left[rows, 1, dim] = mid
-            right[rows, 0, dim] = mid
-            frontier = torch.cat([frontier, left, right])
-            depth = torch.cat([depth, sd + 1, sd + 1])
-    if bar is not None:
-        bar.close()
-    stack.close()
+            bar.close()
+    finally:
+        stack.close()
     if len(frontier):
         done_boxes.append(frontier)
         done_status.append(torch.full((len(frontier),), UNDECIDED, dtype=torch.long, device=dev))
