@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import nnls
@@ -31,6 +32,7 @@ from scipy.optimize import nnls
 from ..closed_form import P_NORM_EPS, closed_form_slack
 from ..exceptions import ProblemError
 from ..fallback import NULL_ROW_Q_TOL, hard_feasible
+from ..isolation import run_in_thread
 from ..problem import ICBFProblem, QPMatrices
 
 __all__ = [
@@ -207,6 +209,10 @@ def _closed_form_w(problem: ICBFProblem) -> np.ndarray | None:
     return p * (q / float(p @ p))
 
 
+REFERENCE_TIME_LIMIT = 10.0
+"""Seconds a reference candidate may take (an abandoned call runs on in its thread)."""
+
+
 def _tight_solve(problem: ICBFProblem, name: str) -> np.ndarray | None:
     import warnings
 
@@ -226,11 +232,19 @@ def _tight_solve(problem: ICBFProblem, name: str) -> np.ndarray | None:
 
         P, G = sp.csc_matrix(P), sp.csc_matrix(G)
     qp = qpsolvers.Problem(P, mats.c, G, mats.h, None, None, lb, ub)
-    try:
+
+    def run() -> Any:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            result = qpsolvers.solve_problem(qp, solver=name, **settings)
+            return qpsolvers.solve_problem(qp, solver=name, **settings)
+
+    try:
+        # quadprog can loop without end on a few degenerate problems: a candidate that
+        # does not answer within REFERENCE_TIME_LIMIT is not the reference either
+        finished, result = run_in_thread(run, REFERENCE_TIME_LIMIT)
     except Exception:  # a candidate that raises simply is not the reference
+        return None
+    if not finished:
         return None
     x = result.x if result.found else None
     if x is None or x.shape != (problem.n_vars,) or not np.all(np.isfinite(x)):
