@@ -3,7 +3,7 @@ the CasADi step (learning.export.compile_filter) in float64 and float32: how far
 moves the next input, and how long a step takes.
 
     python bench/compiled_step.py runs/vehicle-paper [--points 2000] [--seed 0]
-        [--batch 100000]
+        [--batch 100000] [--march x86-64-v3]
 
 States: the system's own initial-state sampler plus N(0, 0.05²) noise; inputs uniform in
 the input set's bounding box, scaled by 0.6. For each point the closed-form learned filter
@@ -12,7 +12,9 @@ table gives the largest |Δu_next| against numpy, the steps whose guard decision
 and the mean time per step of each (one process, interleaved, after a warm-up pass).
 ``--batch N`` also times ``safefilter.batch.step_batch`` on the generated step over N
 such states (every row from a reset filter; all cores) and checks 1,000 of its rows
-against single numpy steps. The CPU model and its vector extensions head the output.
+against single numpy steps. ``--march ARCH`` builds the generated code for ARCH
+(e.g. ``x86-64-v3``: AVX2 and FMA, no AVX-512) instead of ``-march=native``. The CPU
+model and its vector extensions head the output.
 """
 
 from __future__ import annotations
@@ -55,7 +57,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=int, default=0, help="states of the batched timing (0: none)")
+    ap.add_argument("--march", default="native", help="-march of the generated code's build")
     args = ap.parse_args(argv)
+    if args.march != "native":
+        import learning.export.compiled as compiled
+
+        compiled.CFLAGS = tuple(
+            f"-march={args.march}" if f.startswith("-march=") else f for f in compiled.CFLAGS
+        )
     if c_compiler() is None:
         raise SystemExit("no C compiler found: install cc or gcc, or set $CC")
     system_name = args.run.name.split("-")[0]
