@@ -119,7 +119,7 @@ def verify_icbf(
     executor : solvers.executors.Executor or ExecutorOptions, optional
         Where the checking step's chunks run (None: in this process); the report is the
         same on every executor.
-    source : verification.sweep.ModelSource, optional
+    source : verification.model_source.ModelSource, optional
         How a worker rebuilds h, F, phi and safe (default: they are pickled).
 
     Returns

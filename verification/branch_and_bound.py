@@ -38,6 +38,7 @@ from solvers.exceptions import ProblemError
 
 from .bounds import bound_icbf, float64_copy
 from .certificate import STATUS_NAMES, Certificate
+from .model_source import loaded_models, model_source
 
 __all__ = ["CertifySettings", "certify_icbf", "point_margin"]
 
@@ -201,24 +202,11 @@ class CellTask:
     seed: int
 
 
-_MODELS: dict[str, Any] = {}
-"""float64 models rebuilt in this process, by their recipe's key."""
-
-
 def classify_task(task: CellTask) -> tuple[np.ndarray, np.ndarray]:
     """``classify_cells`` in a worker (the models rebuilt once per process)."""
-    key = task.source.key
-    if key not in _MODELS:
-        _MODELS.clear()
-        h, F, phi, _ = task.source.load()
-        _MODELS[key] = tuple(float64_copy(f) for f in (h, F, phi))
-    status, found = classify_cells(_MODELS[key], torch.tensor(task.cells), task.rule, task.seed)
+    h, F, phi, _ = loaded_models(task.source, float64_copy)
+    status, found = classify_cells((h, F, phi), torch.tensor(task.cells), task.rule, task.seed)
     return status.numpy(), found.numpy()
-
-
-def runner_workers(runner: Any) -> int:
-    """The number of tasks an executor runs at once."""
-    return int(getattr(runner, "workers", None) or getattr(runner.options, "workers", None) or 1)
 
 
 def _classify_on(
@@ -230,7 +218,7 @@ def _classify_on(
     dev: torch.device,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Split a round's cells into batches, classify them on the executor, in order."""
-    parts = torch.split(cells.cpu(), max(1, math.ceil(len(cells) / runner_workers(runner))))
+    parts = torch.split(cells.cpu(), max(1, math.ceil(len(cells) / runner.workers)))
     tasks = [CellTask(recipe, p.numpy(), rule, seed) for p in parts]
     got: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for k, out in runner.map_unordered(classify_task, tasks):
@@ -298,7 +286,7 @@ def certify_icbf(
         Where each round's cells are bounded (None: here); a round is split into tasks
         of ``settings.batch`` cells and takes one batch per worker. The cells and their
         statuses do not depend on the executor (the time budget aside).
-    source : verification.sweep.ModelSource, optional
+    source : verification.model_source.ModelSource, optional
         How a worker rebuilds h, F and phi (default: they are pickled).
     """
     s = settings or CertifySettings()
@@ -324,9 +312,7 @@ def certify_icbf(
     if executor is not None:
         from solvers.executors import use_executor
 
-        from .sweep import _source
-
-        recipe = _source(h, F, phi, None, source)
+        recipe = model_source(h, F, phi, None, source)
         runner = stack.enter_context(use_executor(executor))
     else:
         models = tuple(_on(float64_copy(f), dev) for f in (h, F, phi))
@@ -360,7 +346,7 @@ def certify_icbf(
                 break
             order = torch.argsort(volume(frontier), descending=True)
             frontier, depth = frontier[order], depth[order]
-            per_round = s.batch * (1 if runner is None else max(1, runner_workers(runner)))
+            per_round = s.batch * (1 if runner is None else max(1, runner.workers))
             take = min(per_round, len(frontier), s.max_cells - bounded)
             cells, cdepth = frontier[:take], depth[:take]
             frontier, depth = frontier[take:], depth[take:]

@@ -12,19 +12,17 @@ report's histograms), and ``max over S of ‖v*‖ = max(q, 0)/‖p‖``.
 from __future__ import annotations
 
 import math
-import pickle
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
 
-from solvers.exceptions import ProblemError
-
 from .checks import CHECK_NAMES, CheckAccumulator, CheckOutcome, evaluate_points, run_checks
+from .model_source import ModelSource, loaded_models, model_source
 from .samplers import GridSampler, ProductBox, Sampler, VerificationWarning
 from .settings import VerifySettings
 
@@ -32,7 +30,6 @@ __all__ = [
     "ChunkResult",
     "ChunkTask",
     "HIST_KEEP",
-    "ModelSource",
     "SweepResult",
     "check_chunk",
     "check_points",
@@ -119,29 +116,6 @@ def probe_centre(
         )
 
 
-class ModelSource(Protocol):
-    """A small picklable recipe for the models, rebuilt once per worker process.
-
-    ``key`` names the models (for the worker's cache); ``load()`` returns
-    ``(h, F, phi, safe)`` as ``check_points`` takes them (``safe`` may be None).
-    """
-
-    key: str
-
-    def load(self) -> tuple[Any, Any, Any, Labels | None]: ...
-
-
-@dataclass(frozen=True)
-class _PickledModels:
-    """Models shipped as they are (picklable torch modules or functions)."""
-
-    payload: bytes
-    key: str
-
-    def load(self) -> tuple[Any, Any, Any, Labels | None]:
-        return pickle.loads(self.payload)
-
-
 @dataclass(frozen=True)
 class ChunkTask:
     """One chunk of points for a worker: the models' recipe, the points z (c, n + m), the
@@ -168,10 +142,6 @@ class ChunkResult:
     p_norm: np.ndarray
     q: np.ndarray
     safe: np.ndarray | None
-
-
-_LOADED: dict[str, tuple[Any, Any, Any, Labels | None]] = {}
-"""Models rebuilt in this process, by their recipe's key."""
 
 
 def _evaluate(
@@ -204,30 +174,10 @@ def _evaluate(
 
 def check_chunk(task: ChunkTask) -> ChunkResult:
     """Evaluate one chunk in a worker (the models rebuilt once per process)."""
-    key = task.source.key
-    if key not in _LOADED:
-        _LOADED.clear()
-        _LOADED[key] = task.source.load()
-    h, F, phi, safe = _LOADED[key]
+    h, F, phi, safe = loaded_models(task.source)
     # a copy: the points may come from a read-only buffer (Ray's object store)
     z = torch.tensor(task.z, dtype=getattr(torch, task.dtype))
     return _evaluate(h, F, phi, safe, z[:, : task.n], z[:, task.n :], task.start, task.settings)
-
-
-def _source(h: Any, F: Any, phi: Any, safe: Labels | None, source: Any) -> Any:
-    if source is not None:
-        return source
-    try:
-        payload = pickle.dumps((h, F, phi, safe))
-    except Exception as err:  # noqa: BLE001 (any pickling failure means the same)
-        raise ProblemError(
-            "verify_icbf on an executor needs picklable h, F, phi and safe (torch modules or "
-            "module-level functions), or a `source` that rebuilds them in each worker "
-            f"(verification.sweep.ModelSource): {err}"
-        ) from err
-    import hashlib
-
-    return _PickledModels(payload, hashlib.sha256(payload).hexdigest())
 
 
 def check_points(
@@ -337,7 +287,7 @@ def check_points(
     else:
         from solvers.executors import use_executor
 
-        recipe = _source(h, F, phi, safe, source)
+        recipe = model_source(h, F, phi, safe, source)
         dname = str(dtype).replace("torch.", "")
         tasks = [
             ChunkTask(recipe, k, start, np.asarray(z), box.n, settings, dname)

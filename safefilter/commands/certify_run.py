@@ -62,18 +62,13 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
     from solvers.exceptions import SafeFilterError
     from verification import CertifySettings, certify_icbf, system_labels
 
-    from .verify import RunModels, _find, _three
+    from .verify import RunModels, _find, _three, verification_box
 
     system = run.system
     phi = LearnedPhi(
         run.policy, run.dynamics, run.gain, simple=bool(getattr(run.phi, "simple", False))
     )
-    state_pad = args.state_pad if args.state_pad is not None else _find(run.config, "state_pad")
-    input_pad = args.input_pad if args.input_pad is not None else _find(run.config, "input_pad")
-    xb = system.state_box().padded(0.1 if state_pad is None else float(state_pad))
-    ub = system.input_set.bounding_box().padded(0.2 if input_pad is None else float(input_pad))
-    v_max = args.v_max if args.v_max is not None else _find(run.config, "barrier_v_max")
-    v_max = 1.0 if v_max is None else float(v_max)
+    xb, ub, v_max = verification_box(args, run)
     out = args.out or (args.run_dir / "verification")
     try:
         eps, source = _model_error(args, run)

@@ -159,8 +159,22 @@ class _SharedDynamics:
         return self._local.value
 
 
+def verification_box(args: argparse.Namespace, run: Any) -> tuple[Any, Any, float]:
+    """The padded state box, the padded bounding box of U, and v_max of a run: the flags
+    when given, else the run's data-generation pads and barrier_v_max, else 0.1, 0.2, 1."""
+
+    def pick(flag: Any, key: str, default: float) -> float:
+        value = flag if flag is not None else _find(run.config, key)
+        return default if value is None else float(value)
+
+    xb = run.system.state_box().padded(pick(args.state_pad, "state_pad", 0.1))
+    ub = run.system.input_set.bounding_box().padded(pick(args.input_pad, "input_pad", 0.2))
+    return xb, ub, pick(args.v_max, "barrier_v_max", 1.0)
+
+
 class RunModels:
-    """The models of a run folder, rebuilt in each worker (``verification.sweep.ModelSource``)."""
+    """The models of a run folder, rebuilt in each worker
+    (``verification.model_source.ModelSource``)."""
 
     def __init__(self, run_dir: Path, share_dynamics: bool = True) -> None:
         self.run_dir = Path(run_dir).resolve()
@@ -222,14 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     system = run.system
     dynamics = _SharedDynamics(run.dynamics)
     phi = LearnedPhi(run.policy, dynamics, run.gain, simple=bool(getattr(run.phi, "simple", False)))
-    state_pad = args.state_pad if args.state_pad is not None else _find(run.config, "state_pad")
-    input_pad = args.input_pad if args.input_pad is not None else _find(run.config, "input_pad")
-    state_pad = 0.1 if state_pad is None else float(state_pad)
-    input_pad = 0.2 if input_pad is None else float(input_pad)
-    v_max = args.v_max if args.v_max is not None else _find(run.config, "barrier_v_max")
-    v_max = 1.0 if v_max is None else float(v_max)
-    xb = system.state_box().padded(state_pad)
-    ub = system.input_set.bounding_box().padded(input_pad)
+    xb, ub, v_max = verification_box(args, run)
     x_box, u_box = (xb.lo, xb.hi), (ub.lo, ub.hi)
     u_set = system.input_set.bounding_box()
     labels = system_labels(system)

@@ -7,14 +7,12 @@ enclosures, valid at every point of B, of::
     q = −(a·F + p·φ + γ(h)),    and with model error ε:   q_ε = q + ε ‖a‖₂
 
 (q_ε is the worst case of ``−a·(F + δ) − …`` over ‖δ‖₂ ≤ ε). Values come from
-interval propagation (``Jet``), tightened by the mean-value form where the
-Jacobian is known: ``y(B) ⊂ [y(c)] + [J](B)·(B − c)`` with c the box centre and
-``[y(c)]`` itself an enclosure computed on the degenerate box [c, c]. So the
-bounds hold for the real-valued functions the torch code defines (weights taken
-exactly, float64 interval arithmetic rounded outward), not for one rounding of
-them.
-
-``norm_bounds`` gives ``min ‖p‖₂`` and ``max ‖a‖₂`` over the enclosures.
+interval propagation (``Jet``), where every operation's result is also tightened
+by the mean-value form ``y(B) ⊂ [y(c)] + [J](B)·(B − c)``, c the box centre, with
+``[y(c)]`` enclosed alongside. So the bounds hold for the real-valued functions the
+torch code defines (weights taken exactly, float64 interval arithmetic rounded
+outward), not for one rounding of them. ``CellBounds`` also carries ``min ‖p‖₂``
+and ``max ‖a‖₂`` over the enclosures.
 """
 
 from __future__ import annotations
@@ -106,19 +104,6 @@ def _rows(y: Any, n_boxes: int, width: int, name: str) -> Jet:
     return y
 
 
-def _mean_value(y: Jet, centre_value: Jet, lo: torch.Tensor, hi: torch.Tensor, c: Any) -> Pair:
-    """[y(c)] + [J]·[B − c], intersected with y's own enclosure."""
-    if y.jlo is None or y.jhi is None:
-        return y.lo, y.hi
-    dlo, dhi = iv.widen(lo - c, hi - c)
-    shape = (1,) * (y.jlo.dim() - 2) + tuple(dlo.shape[-1:])
-    dl = dlo.reshape(dlo.shape[:1] + shape)
-    dh = dhi.reshape(dhi.shape[:1] + shape)
-    slo, shi = idot(y.jlo, y.jhi, dl, dh)
-    mlo, mhi = iv.widen(centre_value.lo + slo, centre_value.hi + shi)
-    return torch.maximum(y.lo, mlo), torch.minimum(y.hi, mhi)
-
-
 def _gamma_bounds(gamma: Any, h: Pair) -> Pair:
     """γ([h]) for a class-K γ: a float γ₀ (γ₀·h) or an increasing callable on tensors."""
     if callable(gamma):
@@ -162,23 +147,18 @@ def bound_icbf(
     n_boxes, _, d = boxes.shape
     m = d - n
     lo, hi = boxes[:, 0], boxes[:, 1]
-    c = (lo + hi) / 2
     x = Jet.variables(lo[:, :n], hi[:, :n], 0, d)
     u = Jet.variables(lo[:, n:], hi[:, n:], n, d)
     Jet.with_radius([x, u], d)
-    xc, uc = Jet(c[:, :n], c[:, :n]), Jet(c[:, n:], c[:, n:])
+    # Every operation's result is already intersected with its mean-value form at the
+    # box centres (verification.bounds.jet.apply_rule), the outputs' included.
     with torch.no_grad():
         hj = _scalar(h(x, u), n_boxes, "h(x, u)")
-        h_c = _scalar(h(xc, uc), n_boxes, "h(x, u)")
         Fj = _rows(F(x, u), n_boxes, n, "F(x, u)")
-        F_c = _rows(F(xc, uc), n_boxes, n, "F(x, u)")
         phij = _rows(phi(x, u), n_boxes, m, "phi(x, u)")
-        phi_c = _rows(phi(xc, uc), n_boxes, m, "phi(x, u)") if phij.jlo is not None else phij
     if hj.jlo is None or hj.jhi is None:
         raise UnsupportedOperation("h(x, u): its Jacobian was not propagated")
-    h_b = _mean_value(hj, h_c, lo, hi, c)
-    F_b = _mean_value(Fj, F_c, lo, hi, c)
-    phi_b = _mean_value(phij, phi_c, lo, hi, c)
+    h_b, F_b, phi_b = (hj.lo, hj.hi), (Fj.lo, Fj.hi), (phij.lo, phij.hi)
     a = (hj.jlo[:, :n], hj.jhi[:, :n])
     p = (hj.jlo[:, n:], hj.jhi[:, n:])
     g = _gamma_bounds(gamma, h_b)
