@@ -22,8 +22,8 @@ rates; the start-up is reported apart. Ray runs on a private local instance with
 CPUs (``ray.init(address="local")``), or on the cluster at ``--address``. Every
 figure comes from the same run, on the same loaded machine.
 
-Usage: ``python bench/scale_out.py [--address ADDR] [--shards 8] [--starts 8]
-[--horizon 10] [--chunk 20000] [--chunks 8] [--empty 200] [--rounds 2]
+Usage: ``python bench/scale_out.py [--address ADDR] [--shards 16] [--starts 16]
+[--horizon 10] [--chunk 20000] [--chunks 16] [--empty 200] [--rounds 2]
 [--out out/bench/scale_out.json]``
 Needs Ray (``pip install 'safefilter[distributed]'``); prints a Markdown table.
 """
@@ -133,13 +133,17 @@ def main(argv: list[str] | None = None) -> int:
     """Run every kind of task on every executor; print and write the table."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--address", default=None, help="Ray cluster (default: a private one)")
-    ap.add_argument("--shards", type=int, default=8, help="shards of D_F and of D_h each")
-    ap.add_argument("--starts", type=int, default=8, help="benchmark starts")
+    ap.add_argument("--shards", type=int, default=16, help="shards of D_F and of D_h each")
+    ap.add_argument("--starts", type=int, default=16, help="benchmark starts")
     ap.add_argument("--horizon", type=float, default=10.0, help="benchmark T (s)")
     ap.add_argument("--chunk", type=int, default=20000, help="points per verification chunk")
-    ap.add_argument("--chunks", type=int, default=8, help="verification chunks")
+    ap.add_argument("--chunks", type=int, default=16, help="verification chunks")
     ap.add_argument("--empty", type=int, default=200, help="empty tasks")
     ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds (best kept)")
+    ap.add_argument(
+        "--threads", type=int, default=1,
+        help="torch/BLAS threads of every worker (0: cores ÷ workers)",
+    )  # fmt: skip
     ap.add_argument("--out", type=Path, default=Path("out/bench/scale_out.json"))
     args = ap.parse_args(argv)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -159,7 +163,12 @@ def main(argv: list[str] | None = None) -> int:
             for workers in (1, 2):
                 for kind_name in ("local", "ray"):
                     address = args.address if kind_name == "ray" else None
-                    options = ExecutorOptions(kind=kind_name, workers=workers, address=address)
+                    options = ExecutorOptions(
+                        kind=kind_name,
+                        workers=workers,
+                        address=address,
+                        threads_per_worker=args.threads or None,
+                    )
                     with make_executor(options) as executor:
                         t0 = time.perf_counter()
                         list(executor.map_unordered(empty, range(workers)))  # start and warm
@@ -212,6 +221,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             values = [f"{best(kind, e, w):.2f}/s" for e, w in columns]
         lines.append(f"| {kind} | " + " | ".join(values) + " |")
+    for kind in KINDS[1:]:
+        scale = best(kind, "ray", 2) / best(kind, "ray", 1)
+        share = best(kind, "ray", 2) / best(kind, "local", 2)
+        lines.append(
+            f"{kind}: ray ×2 / ray ×1 = {scale:.2f}, ray ×2 / local ×2 = {share:.2f}, "
+            f"local ×2 / local ×1 = {best(kind, 'local', 2) / best(kind, 'local', 1):.2f}"
+        )
     lines += [
         "",
         "Executor start and warm-up (s): "

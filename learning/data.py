@@ -28,6 +28,7 @@ the arrays, which this process writes.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import time
@@ -41,7 +42,7 @@ import numpy as np
 from safefilter.systems.base import position_index
 from safefilter.systems.obstacles import Obstacles
 from safefilter.systems.registry import make_system
-from solvers.atomic_io import atomic_savez, atomic_write_json
+from solvers.atomic_io import atomic_savez, atomic_write_bytes, atomic_write_json
 from solvers.exceptions import ProblemError
 from solvers.executors import Executor, ExecutorOptions, use_executor
 
@@ -172,8 +173,18 @@ class _Shard:
     seed: int
 
 
-def _make_shard(shard: _Shard) -> dict[str, np.ndarray]:
-    """The arrays of one shard (runs in a worker; the parent writes them)."""
+def _make_shard(shard: _Shard) -> bytes:
+    """One shard as the bytes of its ``.npz`` file (runs in a worker; the parent writes
+    them atomically). The worker compresses: on one machine the compression runs on
+    every worker's core instead of the parent's alone, and on a cluster less data
+    travels."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **_shard_arrays(shard))
+    return buffer.getvalue()
+
+
+def _shard_arrays(shard: _Shard) -> dict[str, np.ndarray]:
+    """The arrays of one shard."""
     system = system_from_spec(shard.spec, seed=shard.seed)
     settings = DataSettings(**shard.settings)
     rng = rng_for(shard.seed, shard.dataset, shard.index)
@@ -415,8 +426,8 @@ def _run_shards(
             total=len(every),
             initial=len(every) - len(todo),
         )
-        for index, arrays in done:
-            atomic_savez(Path(todo[index].path), **arrays)
+        for index, data in done:
+            atomic_write_bytes(Path(todo[index].path), data)
         for index, count in runner.last_retries.items():
             retries[todo[index].dataset] = retries.get(todo[index].dataset, 0) + count
     return retries

@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from safefilter.torch_models import jvp
 from solvers.exceptions import ProblemError
 
 __all__ = ["LearnedPhi", "policy_derivative"]
@@ -24,7 +25,8 @@ __all__ = ["LearnedPhi", "policy_derivative"]
 def policy_derivative(
     policy: Any, x: torch.Tensor, xdot: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``π(x)`` (N, m) and ``(∂π/∂x)(x)·ẋ`` (N, m) by a Jacobian-vector product.
+    """``π(x)`` (N, m) and ``(∂π/∂x)(x)·ẋ`` (N, m) by a Jacobian-vector product
+    (``safefilter.torch_models.jvp``).
 
     ``policy`` maps (N, n) to (N, m) row by row (rows do not interact), so the
     JVP of the batch with the tangent ẋ (N, n) is the per-row ``J_i ẋ_i``.
@@ -33,8 +35,7 @@ def policy_derivative(
         # a bounded tensor of the verifier (verification.bounds.Jet) brings its own
         # Jacobian-vector product: torch.func cannot trace it
         return x.jvp(policy, xdot)  # type: ignore[attr-defined]
-    value, tangent = torch.func.jvp(policy, (x,), (xdot,))[:2]
-    return value, tangent
+    return jvp(policy, x, xdot)
 
 
 class LearnedPhi(nn.Module):

@@ -19,6 +19,7 @@ from solvers.exceptions import (
 )
 
 from .cbf import cbf_row
+from .certified_region import CertifiedRegion
 from .class_k import CubicClassK, LinearClassK
 from .filter import FilterResult, ICBFFilter
 from .guards import BarrierGuard, InputSetGuard, LookaheadGuard
@@ -56,6 +57,7 @@ __all__ = [
     "Box",
     "ClassK",
     "CubicClassK",
+    "CertifiedRegion",
     "DoubleIntegrator",
     "Dynamics",
     "FilterResult",

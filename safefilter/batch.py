@@ -22,6 +22,12 @@ Two ways to run it:
 
 X and U may be numpy arrays or torch tensors; the next inputs come back in the type,
 dtype (and device) of U. Computation is in float64.
+
+``filter_batch(filt, X, U_nominal, U_held)`` is the same for ``ICBFFilter.filter``: N
+environments, each with its own held input, tracking its own nominal input with
+``φ = −K(u − u_nominal)``; a row whose held input is NaN starts an episode (it starts
+from its nominal input moved into the input set, as ``filter`` after ``reset()``).
+It is what ``safefilter.gym.SafeVectorActionWrapper`` calls for a vector env.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ import numpy as np
 
 from solvers.exceptions import ProblemError
 
-__all__ = ["BatchResult", "COMPILED_STATUS", "step_batch"]
+__all__ = ["BatchResult", "COMPILED_STATUS", "filter_batch", "step_batch"]
 
 COMPILED_STATUS = {
     0: "solved",
@@ -124,6 +130,81 @@ def step_batch(filt: Any, X: Any, U: Any) -> BatchResult:
     for i in range(N):
         u_next[i], status[i], guarded[i] = _one(filt, x[i], u[i])
     return BatchResult(_like(u_next, U), status.astype(str), guarded)
+
+
+def filter_batch(filt: Any, X: Any, U_nominal: Any, U_held: Any) -> BatchResult:
+    """N ``filt.filter`` steps, one per environment, each with its own held input.
+
+    Row i gives what ``filt.filter(X[i], U_nominal[i])`` gives when the filter holds
+    ``U_held[i]``: one step of ``u̇ = −K(u − u_nominal) + v*`` from u = U_held[i]
+    (K = ``filt.tracking_gain``), guards included, from the filter's current
+    warm-start fractions. A row of ``U_held`` that is all NaN is a new episode: the
+    step starts from ``U_nominal[i]`` moved into the input set (``filter`` after
+    ``reset()``). The filter's own held input and fractions are left as they were.
+
+    Parameters
+    ----------
+    filt : ICBFFilter
+        The filter (its ``filter`` method).
+    X : (N, n) array or tensor
+        States.
+    U_nominal : (N, m) array or tensor
+        Nominal inputs (an agent's actions).
+    U_held : (N, m) array or tensor
+        The inputs each environment holds (applied at the previous step); NaN rows
+        start an episode.
+
+    Returns
+    -------
+    BatchResult
+        ``u_next`` (N, m): the new held inputs, to apply for the next Δt (in the type
+        and dtype of ``U_nominal``); statuses (N,); guard flags (N,).
+
+    Raises
+    ------
+    ProblemError
+        On shapes that do not match, a row of ``U_held`` partly NaN, or what
+        ``filt.filter`` raises for a row (its index named).
+    """
+    x, nominal = _as_numpy("X", X), _as_numpy("U_nominal", U_nominal)
+    held = _as_numpy("U_held", U_held)
+    if not (x.shape[0] == nominal.shape[0] == held.shape[0]):
+        raise ProblemError(
+            f"X, U_nominal and U_held must have the same number of rows, got {x.shape}, "
+            f"{nominal.shape}, {held.shape}"
+        )
+    if held.shape != nominal.shape:
+        raise ProblemError(
+            f"U_held must have the shape of U_nominal {nominal.shape}, got {held.shape}"
+        )
+    fresh = np.isnan(held)
+    partly = fresh.any(axis=1) & ~fresh.all(axis=1)
+    if np.any(partly):
+        raise ProblemError(
+            f"each row of U_held must be finite or all NaN (a new episode); rows "
+            f"{np.flatnonzero(partly)[:5].tolist()} are partly NaN"
+        )
+    one = getattr(filt, "filter", None)
+    if not callable(one) or not hasattr(filt, "_applied"):
+        raise ProblemError(f"filt must be an ICBFFilter (with filter()), got {filt!r}")
+    N = x.shape[0]
+    u_next = np.empty(nominal.shape)
+    status = np.empty(N, dtype=object)
+    guarded = np.zeros(N, dtype=bool)
+    saved = (filt._applied, copy.copy(filt._hints))
+    try:
+        for i in range(N):
+            filt._applied = None if fresh[i].all() else held[i].copy()
+            filt._hints = copy.copy(saved[1])
+            try:
+                u_next[i], result = one(x[i], nominal[i])
+            except ProblemError as err:
+                raise ProblemError(f"row {i}: {err}") from err
+            status[i] = str(getattr(result.status, "value", result.status))
+            guarded[i] = bool(result.guarded)
+    finally:
+        filt._applied, filt._hints = saved
+    return BatchResult(_like(u_next, U_nominal), status.astype(str), guarded)
 
 
 def _one(filt: Any, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, str, bool]:

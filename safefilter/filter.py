@@ -39,6 +39,7 @@ from solvers._validate import as_bound_array
 from solvers.closed_form import closed_form
 from solvers.exceptions import ProblemError
 
+from .certified_region import CertifiedRegion
 from .class_k import as_class_k
 from .filter_result import (
     MODEL_ERROR,
@@ -213,6 +214,11 @@ class ICBFFilter:
         over the whole period Δt and not only at the samples
         (``safefilter.sampled_data``, docs/design.md §2.3); after the closed form's
         soft-min, the largest δ and ε of the rows.
+    certified_region : CertifiedRegion or None
+        The certified cells of a barrier certificate (``safefilter.CertifiedRegion``,
+        from ``verification.certify_icbf`` or a ``certificate.json``): each result's
+        ``certified`` says whether the step's (x, u) lies in one of them; None leaves
+        ``certified`` None.
     state_dim, input_dim : int or None
         n and m, checked on every call before any model runs; None: those of a
         built-in system whose ``dynamics`` method is passed, else fixed by the first
@@ -248,6 +254,7 @@ class ICBFFilter:
         strict: bool = False,
         time_limit: float | None = None,
         sampled_data_margin: SampledDataMargin | None = None,
+        certified_region: CertifiedRegion | None = None,
         state_dim: int | None = None,
         input_dim: int | None = None,
     ) -> None:
@@ -316,6 +323,12 @@ class ICBFFilter:
         self.strict = bool(strict)
         self.time_limit = limit
         self.sampled_data_margin = sampled_data_margin
+        if certified_region is not None and not isinstance(certified_region, CertifiedRegion):
+            raise ProblemError(
+                "certified_region must be a safefilter.CertifiedRegion or None, got "
+                f"{type(certified_region).__name__} (CertifiedRegion.from_certificate(cert))"
+            )
+        self.certified_region = certified_region
         self._solve_options = dict(qp.solver_options)
         if _solve_takes_time_limit():
             self._solve_options["time_limit"] = limit
@@ -530,6 +543,13 @@ class ICBFFilter:
         return x, u
 
     def _step(self, x: Any, u: Any, law: Any) -> tuple[np.ndarray, FilterResult]:
+        u_next, result = self._filter_step(x, u, law)
+        region = self.certified_region
+        if region is not None:
+            result = replace(result, certified=region.contains(x, u))
+        return u_next, result
+
+    def _filter_step(self, x: Any, u: Any, law: Any) -> tuple[np.ndarray, FilterResult]:
         start = time.perf_counter()
         x, u = self._inputs(x, u)
         bad = self._non_finite_argument(x, u)

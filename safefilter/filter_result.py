@@ -33,7 +33,9 @@ class FilterResult:
     (k' = 1 after the soft-min); ``phi`` (m,); ``solution`` the solver's record;
     ``compute_time`` seconds for the whole step; ``guarded`` True when a guard
     (``safefilter.guards``) changed the step; ``flags`` the fallbacks this step took
-    (``FLAGS``; empty on a normal step), each explained in ``solution.message``.
+    (``FLAGS``; empty on a normal step), each explained in ``solution.message``;
+    ``certified`` whether (x, u) lies in a certified cell of the filter's
+    ``certified_region`` (None without one).
     After a ``non-finite-input`` fallback no model was evaluated: ``h``, ``p`` and
     ``q`` are NaN, ``u_next`` and ``v`` are finite.
     """
@@ -48,6 +50,7 @@ class FilterResult:
     compute_time: float
     guarded: bool = False
     flags: tuple[str, ...] = ()
+    certified: bool | None = None
 
     @property
     def status(self) -> Status:

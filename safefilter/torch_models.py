@@ -35,7 +35,43 @@ __all__ = [
     "TorchDynamics",
     "TorchPolicy",
     "apply_gamma",
+    "jvp",
 ]
+
+
+def jvp(fn: Any, x: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``fn(x)`` (N, m) and ``(∂fn/∂x)(x)·v`` (N, m) for x, v (N, n), by two reverse passes.
+
+    With y = fn(x) and a dummy cotangent g (N, m): ``w = (∂y/∂x)ᵀ g`` is linear in g, so
+    ``∂(wᵀv)/∂g = (∂y/∂x) v``, the Jacobian-vector product (the double-backward trick).
+    ``fn`` maps rows to rows (they do not interact), so each row's product is its own
+    ``J_i v_i``; no Jacobian is formed.
+
+    [choice] Not ``torch.func.jvp``: on the verifier's 10⁶-point sweeps this is about
+    1.2× faster on the CPU, and ``torch.func`` imports ``torch._dynamo`` on its first
+    call (over 1 s), which a short ``safefilter verify`` pays each run; nor does it
+    keep global forward-AD state, so one law may be called from several threads.
+
+    Both results are part of the graph (differentiable) when grad mode is on and x or
+    v requires grad; otherwise they are detached, as ``torch.func.jvp`` returns them.
+    """
+    outer = torch.is_grad_enabled() and (x.requires_grad or v.requires_grad)
+    with torch.enable_grad():
+        xr = x if x.requires_grad else x.detach().requires_grad_(True)
+        y = fn(xr)
+        g = torch.zeros_like(y, requires_grad=True)
+        (w,) = torch.autograd.grad(
+            y, xr, g, create_graph=True, allow_unused=True, materialize_grads=True
+        )
+        if not w.requires_grad:  # y does not depend on x: the product is 0
+            tangent = torch.zeros_like(y)
+        else:
+            (tangent,) = torch.autograd.grad(
+                w, g, v, create_graph=outer, allow_unused=True, materialize_grads=True
+            )
+    if not outer:
+        return y.detach(), tangent.detach()
+    return y, tangent
 
 
 def apply_gamma(gamma: Any, h: torch.Tensor) -> torch.Tensor:
@@ -124,9 +160,8 @@ class TorchTrackingLaw(torch.nn.Module):
 
     Notes
     -----
-    ``(∂π/∂x) F`` is a forward-mode directional derivative (``torch.func.jvp``), one
-    per row, so no Jacobian is formed. ``torch.func.jvp`` keeps global forward-AD
-    state: do not call one law from several threads at once.
+    ``(∂π/∂x) F`` is a Jacobian-vector product (``jvp``), one per row, so no
+    Jacobian is formed.
     """
 
     def __init__(self, policy: Any, dynamics: Any, gain: float = 10.0) -> None:
@@ -137,7 +172,7 @@ class TorchTrackingLaw(torch.nn.Module):
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         f = self.dynamics(x, u)
-        pi, dpi = torch.func.jvp(self.policy, (x,), (f,))  # type: ignore[misc]
+        pi, dpi = jvp(self.policy, x, f)
         return dpi - self.gain * (u - pi)
 
 

@@ -229,3 +229,55 @@ def test_cells_and_statuses_are_the_same_on_local_workers() -> None:
     a = serial.counterexamples[np.lexsort(serial.counterexamples.T)]
     b = local.counterexamples[np.lexsort(local.counterexamples.T)]
     np.testing.assert_array_equal(a, b)
+
+
+def test_certified_region_agrees_with_status_at_and_survives_the_json(
+    tmp_path, monkeypatch
+) -> None:
+    import verification.certificate as certificate_module
+    from safefilter import CertifiedRegion
+
+    cert = _disc()
+    region = cert.certified_region()
+    assert len(region) == int((cert.status == "certified").sum()) > 0
+    rng = np.random.default_rng(5)
+    z = rng.uniform(-1.5, 1.5, (400, 2))
+    want = cert.status_at(z[:, :1], z[:, 1:]) == "certified"
+    got = np.array([region.contains(a[:1], a[1:]) for a in z])
+    np.testing.assert_array_equal(got, want)
+    inline = CertifiedRegion.read(cert.write(tmp_path / "inline")["json"])
+    monkeypatch.setattr(certificate_module, "JSON_CELL_LIMIT", 1)  # cells in cells.npz
+    paths = cert.write(tmp_path / "npz")
+    assert "cells" in paths
+    for read in (inline, CertifiedRegion.read(paths["json"])):
+        np.testing.assert_array_equal(read.lo, region.lo)
+        np.testing.assert_array_equal(read.hi, region.hi)
+    with pytest.raises(ProblemError, match="not a certificate.json"):
+        CertifiedRegion.read(tmp_path / "inline" / "report.html")
+
+
+def test_the_filter_reports_whether_its_point_is_certified() -> None:
+    import safefilter as sf
+
+    cert = _disc()
+    filt = sf.ICBFFilter(
+        lambda x, u: np.asarray(u, float) * 1.0,
+        sf.FunctionBarrier(lambda x, u: 1 - x[0] ** 2 - u[0] ** 2),
+        lambda x, u, f=None: -K_GAIN * np.asarray(u, float),
+        dt=0.05, gamma=GAMMA, mode="closed_form", certified_region=cert.certified_region(),
+    )  # fmt: skip
+    rng = np.random.default_rng(2)
+    for x, u in rng.uniform(-1.5, 1.5, (60, 2, 1)):
+        _, result = filt.step(x, u)
+        assert result.certified == (cert.status_at(x[None], u[None])[0] == "certified")
+    plain = sf.ICBFFilter(
+        lambda x, u: np.asarray(u, float) * 1.0,
+        sf.FunctionBarrier(lambda x, u: 1 - x[0] ** 2 - u[0] ** 2),
+        lambda x, u, f=None: -K_GAIN * np.asarray(u, float), dt=0.05, mode="closed_form",
+    )  # fmt: skip
+    assert plain.step(np.array([0.1]), np.array([0.1]))[1].certified is None
+    with pytest.raises(ProblemError, match="certified_region must be"):
+        sf.ICBFFilter(
+            lambda x, u: u, sf.FunctionBarrier(lambda x, u: 1 - x[0] ** 2), dt=0.1,
+            certified_region=cert,
+        )  # fmt: skip

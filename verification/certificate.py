@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from safefilter.certified_region import CertifiedRegion
 from solvers.atomic_io import atomic_savez, atomic_write_bytes, atomic_write_json
 
 __all__ = ["Certificate", "JSON_CELL_LIMIT", "STATUS_NAMES"]
@@ -130,6 +131,12 @@ class Certificate:
             out[hit] = self.status[start + inside[hit].argmax(1)]
             found |= hit
         return out
+
+    def certified_region(self) -> CertifiedRegion:
+        """The certified cells as a ``safefilter.CertifiedRegion``: give it to the filter
+        (``ICBFFilter(..., certified_region=...)``) and each ``FilterResult.certified``
+        says whether the step's (x, u) lies in one."""
+        return CertifiedRegion.from_certificate(self)
 
     def counts(self) -> dict[str, int]:
         """Cells per status."""

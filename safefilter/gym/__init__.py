@@ -15,6 +15,16 @@ and registers ``safefilter/Vehicle-v0`` and ``safefilter/DoubleIntegrator-v0``
     obs, info = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     info["safefilter"].status
+
+For a vector env, ``SafeVectorActionWrapper`` filters all sub-envs' actions in one
+call (``safefilter.batch.filter_batch``), each sub-env with its own held input::
+
+    from safefilter.gym import SafeVectorActionWrapper
+
+    envs = SafeVectorActionWrapper(gym.make_vec("safefilter/Vehicle-v0", num_envs=8), filt)
+    obs, info = envs.reset(seed=0)
+    obs, reward, terminated, truncated, info = envs.step(envs.action_space.sample())
+    info["safefilter_status"]           # (8,)
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
     raise ImportError("safefilter.gym needs gymnasium>=1.0: pip install 'gymnasium>=1.0'") from exc
 
 from .envs import DoubleIntegratorEnv, SystemEnv, VehicleEnv
+from .vector import SafeVectorActionWrapper, vector_env_states
 from .wrapper import SafeActionWrapper, env_state
 
 __all__ = [
@@ -32,10 +43,12 @@ __all__ = [
     "ENV_IDS",
     "MAX_EPISODE_STEPS",
     "SafeActionWrapper",
+    "SafeVectorActionWrapper",
     "SystemEnv",
     "VehicleEnv",
     "env_state",
     "register_envs",
+    "vector_env_states",
 ]
 
 MAX_EPISODE_STEPS = 100

@@ -11,7 +11,19 @@ from gymnasium import spaces
 
 from solvers.exceptions import ProblemError
 
-__all__ = ["SafeActionWrapper", "env_state"]
+__all__ = ["CLIP_TOLERANCE", "SafeActionWrapper", "clip_to_box", "env_state"]
+
+CLIP_TOLERANCE = 1e-9
+"""A filter input outside the box by at most this much (relative, 1 + |u|) is
+rounding: it is clipped without being reported as clipped."""
+
+
+def clip_to_box(u: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, Any]:
+    """``u`` (..., m) clipped into [low, high] (m,), and whether each row was moved by
+    more than rounding (``CLIP_TOLERANCE``): a bool for u (m,), a (N,) array for (N, m)."""
+    tol = CLIP_TOLERANCE * (1.0 + np.abs(u))
+    moved = np.any((u < low - tol) | (u > high + tol), axis=-1)
+    return np.clip(u, low, high), (bool(moved) if np.ndim(moved) == 0 else moved)
 
 
 def env_state(env: gymnasium.Env) -> np.ndarray:
@@ -112,10 +124,6 @@ class SafeActionWrapper(gymnasium.ActionWrapper):
         self._last_result: Any = None
         self._last_clipped = False
 
-    CLIP_TOLERANCE = 1e-9
-    """A filter input outside the box by at most this much (relative, 1 + |u|) is
-    rounding: it is clipped without setting ``info["safefilter_clipped"]``."""
-
     @property
     def last_result(self) -> Any:
         """The ``FilterResult`` of the latest step (None before the first)."""
@@ -148,9 +156,7 @@ class SafeActionWrapper(gymnasium.ActionWrapper):
         if not np.all(np.isfinite(u)):
             fallback = self._centre if self._last_applied is None else self._last_applied
             u = np.where(np.isfinite(u), u, fallback)
-        tol = self.CLIP_TOLERANCE * (1.0 + np.abs(u))
-        clipped = bool(np.any(u < self._low - tol) or np.any(u > self._high + tol))
-        u = np.clip(u, self._low, self._high)
+        u, clipped = clip_to_box(u, self._low, self._high)
         safe = u.reshape(space.shape).astype(space.dtype)
         # rounding to a narrower dtype stays within [low, high] (both are in the dtype)
         safe = np.clip(safe, space.low, space.high)

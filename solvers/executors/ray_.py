@@ -1,24 +1,27 @@
-"""The ``ray`` executor: every task a Ray task, on a cluster or a private local instance.
+"""The ``ray`` executor: ``workers`` Ray actors on a cluster or a private local instance.
 
 ``ExecutorOptions.address`` picks the cluster (``ray.init(address=...)``: ``HOST:PORT``,
 ``auto`` for the one ``ray start`` left running here); None starts a private instance
 for the job (``ray.init(address="local")``), shut down again by ``close``. Ray is
 imported only here, when the executor first runs, so ``import solvers`` stays cheap.
 
-At most ``workers`` tasks are in flight (default: the cluster's CPUs), so stopping a
-job cancels little. Each task asks Ray for ``threads_per_worker`` CPUs (default: the
-cluster's CPUs divided by the workers, at least 1 and at most one node's CPUs) and
-runs with that many torch and BLAS threads. Tasks are submitted with Ray's own
-retries off (``max_retries=0``) and rerun here when the worker or node running them
-dies (``WorkerCrashedError``, ``NodeDiedError``, ``ObjectLostError``,
-``OutOfMemoryError``), up to ``ExecutorOptions.max_retries`` times: the same
-behaviour as Ray's task retries, with each rerun counted in ``retries``. A task that
-raises is not rerun; its exception is raised in the caller.
+[choice] The tasks run on ``workers`` long-lived actors (``TaskRunner``), one task at
+a time each, not as one Ray task per spec. A call to a running actor skips Ray's
+per-task scheduling and worker lease: on 2 cores an empty task costs about 0.8 ms
+through an actor against about 2 ms as a Ray task, which is 10–20 % of a datagen
+shard or a verification chunk (``bench/scale_out.py``, docs/scale-out.md). Each actor
+reserves ``threads_per_worker`` CPUs for its life (default: the cluster's CPUs divided
+by the workers, at least 1 and at most one node's CPUs), is spread over the nodes
+(``scheduling_strategy="SPREAD"``), and runs with that many torch and BLAS threads,
+in the driver's working directory where that folder exists on its machine (so
+relative paths in specs mean the same on every node of a single-machine or
+shared-filesystem cluster).
 
-Every task runs in the driver's working directory where that folder exists on the
-worker's machine (so relative paths in specs mean the same on every node of a
-single-machine or shared-filesystem cluster), with ``threads_per_worker`` torch and
-BLAS threads.
+An actor that dies (its process killed, out of memory, its node lost:
+``RayActorError``, ``WorkerCrashedError``, ``NodeDiedError``, ``ObjectLostError``,
+``OutOfMemoryError``) is replaced by a new one and the task it was running is rerun,
+up to ``ExecutorOptions.max_retries`` times per task, each rerun counted in
+``retries``. A task that raises is not rerun; its exception is raised in the caller.
 """
 
 from __future__ import annotations
@@ -35,15 +38,23 @@ from .base import Executor, TaskLostError
 from .options import ExecutorOptions, available_cores, threads_per_worker
 from .worker import limit_threads, thread_environment
 
-__all__ = ["RayExecutor", "run_ray_task"]
+__all__ = ["RayExecutor", "TaskRunner"]
 
 
-def run_ray_task(fn: Callable[[Any], Any], spec: Any, threads: int, cwd: str) -> Any:
-    """What each Ray task runs: thread limits, the driver's folder, then ``fn(spec)``."""
-    limit_threads(threads)
-    if os.path.isdir(cwd):
-        os.chdir(cwd)
-    return fn(spec)
+class TaskRunner:
+    """The body of each Ray actor: its thread limit and folder once, then ``fn(spec)``
+    per call."""
+
+    def __init__(self, threads: int, cwd: str) -> None:
+        limit_threads(threads)
+        if os.path.isdir(cwd):
+            os.chdir(cwd)
+
+    def run(self, fn: Callable[[Any], Any], spec: Any) -> Any:
+        return fn(spec)
+
+    def ready(self) -> int:
+        return os.getpid()
 
 
 def _import_ray() -> Any:
@@ -59,13 +70,14 @@ def _import_ray() -> Any:
 
 
 class RayExecutor(Executor):
-    """Ray tasks on the cluster at ``options.address`` (None: a private local instance)."""
+    """Ray actors on the cluster at ``options.address`` (None: a private local instance)."""
 
     def __init__(self, options: ExecutorOptions) -> None:
         super().__init__(options)
         self._ray: Any = None
         self._owns = False
-        self._remote: Any = None
+        self._actor_class: Any = None
+        self._actors: list[Any] = []
         self._workers = options.workers or 0
         self._threads = options.threads_per_worker or 0
 
@@ -89,14 +101,15 @@ class RayExecutor(Executor):
         self._workers = self.options.workers or cpus
         threads = self.options.threads_per_worker or threads_per_worker(cpus, self._workers)
         self._threads = max(1, min(threads, max(per_node, default=1)))
-        # Each task asks for the cores its threads use, and its worker process starts
-        # with the thread variables set (BLAS reads them once, when numpy loads).
-        self._remote = ray.remote(
+        # Each actor reserves the cores its threads use, and its process starts with the
+        # thread variables set (BLAS reads them once, when numpy loads).
+        self._actor_class = ray.remote(
             num_cpus=self._threads,
-            max_retries=0,
-            retry_exceptions=False,
+            max_restarts=0,
+            max_task_retries=0,
+            scheduling_strategy="SPREAD",
             runtime_env={"env_vars": thread_environment(self._threads)},
-        )(run_ray_task)
+        )(TaskRunner)
         self._ray = ray
         return ray
 
@@ -110,31 +123,50 @@ class RayExecutor(Executor):
         self._connect()
         return self._threads
 
+    def _new_actor(self) -> Any:
+        return self._actor_class.remote(self._threads, os.getcwd())
+
     def _lost_errors(self, ray: Any) -> tuple[type[BaseException], ...]:
-        names = ("WorkerCrashedError", "NodeDiedError", "ObjectLostError", "OutOfMemoryError")
+        names = (
+            "RayActorError",
+            "WorkerCrashedError",
+            "NodeDiedError",
+            "ObjectLostError",
+            "OutOfMemoryError",
+        )
         return tuple(getattr(ray.exceptions, n) for n in names if hasattr(ray.exceptions, n))
 
     def _run(self, fn: Callable[[Any], Any], specs: Sequence[Any]) -> Iterator[tuple[int, Any]]:
         ray = self._connect()
         lost_errors = self._lost_errors(ray)
-        cwd = os.getcwd()
+        while len(self._actors) < min(self._workers, len(specs)):
+            self._actors.append(self._new_actor())
         fn_ref = ray.put(fn)
         queue = deque(range(len(specs)))
-        pending: dict[Any, int] = {}
+        idle = deque(range(len(self._actors)))
+        pending: dict[Any, tuple[int, int]] = {}  # ref → (task index, actor slot)
         reruns: dict[int, int] = {}
         try:
             while queue or pending:
-                while queue and len(pending) < self._workers:
-                    index = queue.popleft()
-                    ref = self._remote.remote(fn_ref, specs[index], self._threads, cwd)
-                    pending[ref] = index
+                while queue and idle:
+                    slot, index = idle.popleft(), queue.popleft()
+                    ref = self._actors[slot].run.remote(fn_ref, specs[index])
+                    pending[ref] = (index, slot)
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 for ref in ready:
-                    index = pending.pop(ref)
+                    index, slot = pending.pop(ref)
                     try:
                         result = ray.get(ref)
+                    except ray.exceptions.RayTaskError as err:
+                        idle.append(slot)
+                        cause = getattr(err, "cause", None)
+                        if isinstance(cause, Exception):
+                            raise cause from err
+                        raise
                     except lost_errors as err:
                         reruns[index] = reruns.get(index, 0) + 1
+                        self._actors[slot] = self._new_actor()  # the old one is gone
+                        idle.append(slot)
                         if reruns[index] > self.options.max_retries:
                             raise TaskLostError(
                                 f"task {index} was lost with its worker {reruns[index]} times "
@@ -143,19 +175,23 @@ class RayExecutor(Executor):
                         self._count_retry(index)
                         queue.appendleft(index)
                         continue
-                    except ray.exceptions.RayTaskError as err:
-                        cause = getattr(err, "cause", None)
-                        if isinstance(cause, Exception):
-                            raise cause from err
-                        raise
+                    idle.append(slot)
                     yield index, result
         finally:
-            for ref in pending:  # a task raised, or the caller stopped early
+            for ref, (_, slot) in pending.items():  # a task raised, or the caller stopped
                 with contextlib.suppress(Exception):
-                    ray.cancel(ref, force=True)
+                    ray.cancel(ref, force=False)
+                # A cancelled call may still be running: its actor is not reused.
+                with contextlib.suppress(Exception):
+                    ray.kill(self._actors[slot])
+                self._actors[slot] = self._new_actor()
 
     def close(self) -> None:
         ray, self._ray = self._ray, None
+        for actor in self._actors:
+            with contextlib.suppress(Exception):
+                ray.kill(actor)
+        self._actors = []
         if ray is not None and self._owns:
             ray.shutdown()
         self._owns = False
