@@ -4,13 +4,16 @@ Four kinds of task, each run on ``local`` (spawned processes) and ``ray`` with 1
 2 workers, side by side in one run:
 
 - **empty**: a task that returns its spec: what the executor itself costs per task;
-- **datagen shards**: ``learning.data.generate_data`` of the vehicle, D_F and D_h with the
-  ``small`` preset's settings (30 ten-second trajectories, 300 labelled samples a
-  shard), ``--shards`` shards of each;
+- **datagen shards**: ``learning.data.generate_data`` of the vehicle with the ``small``
+  preset's settings: ``--shards`` shards each of D_F (30 ten-second random-input
+  trajectories a shard) and D_h (300 labelled samples a shard), and
+  ``--expert-shards`` shards of D_c (7 NMPC expert trajectories a shard, the part of
+  a real datagen that takes the time), as one job with its merge;
 - **benchmark starts**: ``safefilter.experiments.harness.run_methods``, the ``oracle``
   method from ``--starts`` seeded starts (T = ``--horizon`` s);
 - **verification chunks**: ``verification.sweep.check_points`` on one chunk of
-  ``--chunk`` uniform points of an analytic barrier (h = 1 − ‖x‖² − ‖u‖², ẋ = u,
+  ``--chunk`` uniform points (default the verifier's own chunk size, 65,536) of an
+  analytic barrier (h = 1 − ‖x‖² − ‖u‖², ẋ = u,
   u̇ = −u) per task.
 
 The executors take turns (local ×1, ray ×1, local ×2, ray ×2, ``--rounds`` times) and
@@ -23,7 +26,7 @@ CPUs (``ray.init(address="local")``), or on the cluster at ``--address``. Every
 figure comes from the same run, on the same loaded machine.
 
 Usage: ``python bench/scale_out.py [--address ADDR] [--shards 16] [--starts 16]
-[--horizon 10] [--chunk 20000] [--chunks 16] [--empty 200] [--rounds 2]
+[--expert-shards 4] [--horizon 10] [--chunk 65536] [--chunks 16] [--empty 200] [--rounds 2]
 [--out out/bench/scale_out.json]``
 Needs Ray (``pip install 'safefilter[distributed]'``); prints a Markdown table.
 """
@@ -43,6 +46,7 @@ import numpy as np
 
 from solvers.atomic_io import atomic_write_json
 from solvers.executors import Executor, ExecutorOptions, make_executor
+from verification.settings import SamplingSettings
 
 
 def empty(spec: int) -> int:
@@ -102,10 +106,15 @@ def _rate(executor: Executor, kind: str, args: argparse.Namespace) -> tuple[int,
 
             small = get_preset("small")
             per = small.data.shard_size  # D_F: per trajectories a shard, D_h: 10 per samples
-            data = {"n_random": per * args.shards, "n_labelled": 10 * per * args.shards}
+            data = {
+                "n_random": per * args.shards,
+                "n_labelled": 10 * per * args.shards,
+                "n_expert": max(1, per // 4) * args.expert_shards,  # NMPC: per // 4 a shard
+            }
             preset = small.replace(name="bench", data=data)
+            datasets = ("D_F", "D_h") + (("D_c",) if args.expert_shards else ())
             generate_data(
-                tmp, Vehicle(), preset, progress=False, datasets=("D_F", "D_h"), executor=executor
+                tmp, Vehicle(), preset, progress=False, datasets=datasets, executor=executor
             )
         else:
             from safefilter.experiments.harness import run_methods
@@ -134,9 +143,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--address", default=None, help="Ray cluster (default: a private one)")
     ap.add_argument("--shards", type=int, default=16, help="shards of D_F and of D_h each")
+    ap.add_argument(
+        "--expert-shards", type=int, default=4,
+        help="shards of D_c (the NMPC expert's trajectories, the slow part of datagen)",
+    )  # fmt: skip
     ap.add_argument("--starts", type=int, default=16, help="benchmark starts")
     ap.add_argument("--horizon", type=float, default=10.0, help="benchmark T (s)")
-    ap.add_argument("--chunk", type=int, default=20000, help="points per verification chunk")
+    ap.add_argument(
+        "--chunk", type=int, default=SamplingSettings().chunk_size,
+        help="points per verification chunk (default: the verifier's chunk size)",
+    )  # fmt: skip
     ap.add_argument("--chunks", type=int, default=16, help="verification chunks")
     ap.add_argument("--empty", type=int, default=200, help="empty tasks")
     ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds (best kept)")

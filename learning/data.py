@@ -179,7 +179,7 @@ def _make_shard(shard: _Shard) -> bytes:
     every worker's core instead of the parent's alone, and on a cluster less data
     travels."""
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **_shard_arrays(shard))
+    np.savez_compressed(buffer, **_shard_arrays(shard))  # type: ignore[arg-type]
     return buffer.getvalue()
 
 

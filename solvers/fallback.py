@@ -70,7 +70,20 @@ def hard_feasible(problem: ICBFProblem) -> bool:
     the exact slack mode relaxes; a *returned point* is judged by the looser
     ``FEASIBILITY_TOL`` (``solvers.certify``), so a point within tolerance of a
     problem that is infeasible by less than that is still accepted as solved.
+
+    The answer is kept on the (immutable) problem, as its other derived data
+    are, so the back-ends of one problem share one LP.
     """
+    known = problem.__dict__.get("_hard_feasible")
+    if known is not None:
+        return bool(known)
+    answer = _hard_feasible(problem)
+    problem.__dict__["_hard_feasible"] = answer
+    return answer
+
+
+def _hard_feasible(problem: ICBFProblem) -> bool:
+    """``hard_feasible`` without the cache."""
     if problem.bounds_empty:
         return False
     hard = ~problem.soft
@@ -89,7 +102,8 @@ def hard_feasible(problem: ICBFProblem) -> bool:
 
 
 def _margin(p: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
-    """``t*`` of the margin LP (−inf when the LP fails), scaled for conditioning.
+    """``t*`` of the margin LP, scaled for conditioning (a lower bound on it where the LP
+    solver stops early; −inf when no point is found).
 
     With ``v = σu`` (σ the largest ``|q_i| / ‖p_i‖∞``, at least 1) and each row
     divided by its largest coefficient, the LP's entries are O(1) even where
@@ -118,6 +132,21 @@ def _margin(p: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray) 
     c = np.zeros(m + 1)
     c[-1] = -1.0
     res = linprog(c, A_ub=A, b_ub=b, bounds=bounds, method="highs")
-    if res.status != 0 or res.x is None:
-        return -np.inf
-    return float(res.x[-1])
+    if res.status == 0 and res.x is not None:
+        return float(res.x[-1])
+    # HiGHS stopped without an optimum (it does, "model status unknown", on boxes ~1e14
+    # wide after scaling): a point is still a certificate. The margin any v in the box
+    # achieves is a lower bound on t*, so the best of the LP's last point and the optimum
+    # of the LP without the box, each clipped into the box, is returned (−inf if none).
+    points = [res.x] if res.x is not None else []
+    free = linprog(c, A_ub=A, b_ub=b, bounds=[(None, None)] * m + [(None, 1.0)], method="highs")
+    if free.x is not None:
+        points.append(free.x)
+    best = -np.inf
+    for x in points:
+        v = np.clip(sigma * np.asarray(x[:m], dtype=float), lower, upper)
+        with np.errstate(over="ignore", invalid="ignore"):
+            t = float(np.min((p @ v - q) / weight))
+        if np.isfinite(t):
+            best = max(best, min(t, 1.0))
+    return best

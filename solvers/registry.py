@@ -156,8 +156,8 @@ def solve(
         time as its own option; any other one (quadprog, PIQP, ProxQP, a
         registered back-end without the attribute) runs where it can be
         abandoned when the time is up: a daemon thread, or, for PIQP and ProxQP
-        (which hold the GIL), a worker process that is terminated
-        (``solvers.isolation``).
+        (which hold the GIL) and quadprog (which can loop without end), a
+        worker process that is terminated (``solvers.isolation``).
         A call that ends without an optimal point after using up its time
         returns the fallback v with status ``time-limit``.
     **options
@@ -318,8 +318,8 @@ def _run_abandonable(
     """Run ``backend.solve`` where it can be abandoned; ``(False, None)`` if not back in time.
 
     A back-end with ``isolation = "process"`` (a built-in one whose solver holds
-    the GIL) runs in its worker process, killed on time-out; any other one in a
-    daemon thread (``solvers.isolation``).
+    the GIL, or may never return) runs in its worker process, killed on
+    time-out; any other one in a daemon thread (``solvers.isolation``).
     """
     from .isolation import run_in_thread, worker_for
 

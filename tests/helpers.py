@@ -1,4 +1,4 @@
-"""Helpers shared by the learning and verification tests (imported as ``helpers``: pytest
+"""Helpers shared by the tests (imported as ``helpers``: pytest
 puts tests/ on the path). Torch and the verifier are imported where used, so importing this
 module needs neither."""
 
@@ -85,3 +85,16 @@ def tiny_preset(**fields: Any) -> Any:
     from learning.presets import get_preset
 
     return get_preset("small").replace(name="tiny", data=TINY_DATA, **fields)
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (Linux ``/proc`` state Z)."""
+    import os
+    from pathlib import Path
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")

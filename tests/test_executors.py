@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import process_alive
 
 from solvers.exceptions import ProblemError
 from solvers.executors import (
@@ -54,15 +55,6 @@ def thread_report(_: int) -> tuple[str | None, int]:
     import torch
 
     return os.environ.get("OMP_NUM_THREADS"), torch.get_num_threads()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split()[2] == "Z")
 
 
 # ----------------------------------------------------------------- options
@@ -187,14 +179,14 @@ def test_local_workers_exit_when_their_parent_is_killed(tmp_path: Path) -> None:
             assert parent.poll() is None, "the parent exited early"
             time.sleep(0.1)
         workers = [int(p.name) for p in pids.iterdir()]
-        assert len(workers) == 2 and all(_alive(pid) for pid in workers)
+        assert len(workers) == 2 and all(process_alive(pid) for pid in workers)
         children = _children(parent.pid)
         parent.send_signal(signal.SIGKILL)
         parent.wait()
         deadline = time.monotonic() + 60
-        while any(_alive(pid) for pid in children) and time.monotonic() < deadline:
+        while any(process_alive(pid) for pid in children) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not [pid for pid in children if _alive(pid)], "children outlived their parent"
+        assert not [pid for pid in children if process_alive(pid)], "children outlived their parent"
         assert set(workers) <= set(children)
     finally:
         if parent.poll() is None:

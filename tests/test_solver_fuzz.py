@@ -24,6 +24,10 @@ from solvers.study.fuzz import FuzzCounts, check_solution, random_problem, run_f
 from solvers.study.measure import silenced_c_stdout
 from solvers.study.reference import reference_solution
 
+TEST_GRACE = 2.0
+"""Seconds a call may return after its limit here: the suite runs on shared machines, where a
+call may wait for a core; ``bench/fuzz_solvers.py`` holds calls to ``TIME_LIMIT_GRACE``."""
+
 SLOW_BACKENDS = ("scs", "cvxpy")
 """Back-ends whose calls take tens of ms on hard instances: fewer trials here."""
 
@@ -41,7 +45,7 @@ def _report(counts: FuzzCounts) -> str:
 @pytest.mark.slow
 def test_seeded_random_problems_on_every_fast_backend() -> None:
     with silenced_c_stdout():
-        counts, _ = run_fuzz(400, seed=20240611, solvers=FAST, bad_input_every=8)
+        counts, _ = run_fuzz(400, seed=20240611, solvers=FAST, bad_input_every=8, grace=TEST_GRACE)
     assert counts.total("trials") > 0
     assert counts.failures() == 0, _report(counts)
     # the fuzz set must exercise the claims it checks
@@ -53,7 +57,7 @@ def test_seeded_random_problems_on_the_slow_backends() -> None:
     if not SLOW:
         pytest.skip("scs / cvxpy not installed")
     with silenced_c_stdout():
-        counts, _ = run_fuzz(60, seed=7, solvers=SLOW, bad_input_every=0)
+        counts, _ = run_fuzz(60, seed=7, solvers=SLOW, bad_input_every=0, grace=TEST_GRACE)
     assert counts.failures() == 0, _report(counts)
 
 
@@ -165,4 +169,174 @@ def test_each_backend_survives_extreme_scales(name) -> None:
                     assert name == "closed_form" and k > 1
                     continue
                 check_solution(name, prob, sol, reference_solution(prob), counts)
+    assert counts.failures() == 0, _report(counts)
+
+
+# Found by bench/fuzz_solvers.py: every q ~1e-30, rows one and three nearly opposite, so the
+# feasible set is a thin wedge through the origin and the optimum is v ≈ 0. Clarabel (alone
+# and under cvxpy) stopped 4.9e-6 from it on both rows, with large, nearly cancelling
+# multipliers that the honesty rule accepts; PIQP stopped 4.2e-7 from it.
+WEDGE = ICBFProblem(
+    p=[
+        [-0.5560616948728894, 0.01665072204488064],
+        [0.0002007067260505796, -8.467982562608328e-05],
+        [0.5405926445814685, -0.030078508874872206],
+    ],
+    q=[1.897545339203082e-30, -4.727773483788257e-31, -3.275569770801674e-31],
+)
+
+
+@pytest.mark.parametrize("name", ["clarabel", "cvxpy", "piqp"])
+def test_interior_point_answer_on_the_degenerate_wedge_agrees_with_the_reference(name) -> None:
+    if name not in solvers.available_solvers():
+        pytest.skip(f"{name} not installed")
+    ref = reference_solution(WEDGE)
+    assert ref.trusted and np.abs(ref.v).max() < 1e-20
+    with silenced_c_stdout(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sol = solve(WEDGE, name)
+    counts = FuzzCounts()
+    check_solution(name, WEDGE, sol, ref, counts)
+    assert counts.failures() == 0, _report(counts)
+    assert sol.optimal, sol.message  # polished to the exact optimum, not merely refused
+    assert float(np.abs(sol.v - ref.v).max()) <= 1e-6
+
+
+def test_polish_finds_the_exact_optimum_from_an_interior_point_answer() -> None:
+    from solvers.polish import polish
+
+    # the point Clarabel returned on WEDGE: on rows one and three, 4.9e-6 from the optimum
+    exact, why = polish(WEDGE, np.array([-1.76781931e-07, -4.92595451e-06]))
+    assert why == "" and exact is not None
+    assert float(np.abs(exact).max()) < 1e-20
+    # a soft row past a bound: v₂ ≤ 0.25 holds v₂ below the row's 0.5, so (ρ large) v₂ sits
+    # on the bound and the slack s = 0.5 − v₂ = 0.25 is paid; a point 3e-7 off is pulled in
+    prob = ICBFProblem([[1.0, 0.0], [0.0, 1.0]], [1.0, 0.5], soft=[False, True], v_ub=[5, 0.25])
+    exact, why = polish(prob, np.array([1.0 + 3e-7, 0.25 - 2e-7, 0.25 - 1e-7]))
+    assert why == "" and exact is not None
+    np.testing.assert_allclose(exact, [1.0, 0.25, 0.25], atol=1e-12)
+
+
+def test_an_unconfirmed_polish_downgrades_the_claim_with_its_reason(monkeypatch) -> None:
+    import solvers.polish as polish_module
+
+    prob = ICBFProblem([[1.0, 0.0]], [1.0], v_lb=[-5, -5], v_ub=[5, 5])
+    w = np.array([1.0, 0.0])
+    ok = polish_module.polished_answer(prob, w, "clarabel", 0.0)
+    assert ok.optimal
+    monkeypatch.setattr(polish_module, "polish", lambda problem, w: (None, "no settled set"))
+    bad = polish_module.polished_answer(prob, w, "clarabel", 0.0)
+    assert not bad.optimal and bad.fallback and bad.status is solvers.Status.SOLVER_FAILED
+    assert "polish could not confirm" in bad.message and "no settled set" in bad.message
+
+
+def test_fuzz_chunk_is_seeded_by_its_index_and_counts_merge() -> None:
+    from solvers.study.fuzz import fuzz_chunk
+
+    names = [n for n in ("daqp_direct", "closed_form") if n in solvers.available_solvers()]
+    spec = dict(
+        seed=3, chunk=1, start=40, size=20, solvers=names, bad_input_every=10, time_limit=1.0
+    )
+    a, b = fuzz_chunk(spec), fuzz_chunk(spec)
+    assert a["counts"] == b["counts"] and a["size"] == 20
+    other = fuzz_chunk({**spec, "chunk": 2})
+    assert other["counts"] != a["counts"]  # another chunk draws other problems
+    total = FuzzCounts.from_dict(a)
+    total.merge(FuzzCounts.from_dict(other))
+    for name in names:
+        assert total.counts[name]["trials"] == (
+            a["counts"][name]["trials"] + other["counts"][name]["trials"]
+        )
+    assert set(total.max_call_s) == set(names)
+    with pytest.raises(ProblemError, match="time_limit"):
+        fuzz_chunk({k: v for k, v in spec.items() if k != "time_limit"})
+    with pytest.raises(ProblemError, match="counts"):
+        FuzzCounts.from_dict({"totals": {}})
+
+
+def test_a_call_past_its_time_limit_is_counted() -> None:
+    import time as _time
+
+    from solvers.study.fuzz import TIME_LIMIT_GRACE, trial
+
+    class Overrunning:
+        """Claims a native limit but ignores it: returns ``TIME_LIMIT_GRACE`` + 0.1 s late."""
+
+        name = "test_overrunning"
+        native_time_limit = True
+
+        def solve(self, problem, **options):
+            _time.sleep(float(options["time_limit"]) + TIME_LIMIT_GRACE + 0.1)
+            return solvers.get_backend("daqp_direct").solve(problem)
+
+    solvers.register(Overrunning())
+    try:
+        counts = FuzzCounts()
+        trial(ICBFProblem([[1.0, 0.0]], [1.0]), [Overrunning.name], counts, time_limit=0.05)
+        assert counts.counts[Overrunning.name]["over_time_limit"] == 1
+        assert counts.failures() == 1 and counts.max_call_s[Overrunning.name] > 0.35
+        counts = FuzzCounts()
+        trial(ICBFProblem([[1.0, 0.0]], [1.0]), ["daqp_direct"], counts, time_limit=0.05)
+        assert counts.failures() == 0, _report(counts)
+    finally:
+        solvers.registry._BACKENDS.pop(Overrunning.name)
+
+
+def test_bench_fuzz_resumes_from_the_chunks_on_disk(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    names = [n for n in ("daqp_direct", "closed_form") if n in solvers.available_solvers()]
+    script = Path(__file__).resolve().parents[1] / "bench" / "fuzz_solvers.py"
+    out = tmp_path / "solvers.json"
+    cmd = [sys.executable, str(script), "--problems", "30", "--chunk", "10", "--workers", "1"]
+    cmd += ["--solvers", ",".join(names), "--no-progress", "--out", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=300)
+    first = json.loads(out.read_text())
+    assert first["problems_done"] == 30 and first["chunks_done"] == 3 and first["failures"] == 0
+    # an interrupted run: one chunk missing on disk is run again, the others are kept
+    partial = dict(first)
+    partial["chunks"] = {k: v for k, v in first["chunks"].items() if k != "1"}
+    out.write_text(json.dumps(partial))
+    again = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
+    assert "1 chunks run now" in again.stdout
+    second = json.loads(out.read_text())
+    assert second["counts"] == first["counts"] and second["totals"] == first["totals"]
+    # another plan on the same file is refused, naming what differs
+    other = subprocess.run([*cmd, "--seed", "5"], capture_output=True, text=True, timeout=300)
+    assert other.returncode != 0 and "seed" in other.stderr
+
+
+# Found by bench/fuzz_solvers.py: rows one and two are opposite (a band of width ~9e149 in pᵀv),
+# row three is a null row (‖p‖² ≤ P_NORM_EPS, q < 0), the box is ~1e156 wide. HiGHS stopped
+# the margin LP with "model status unknown", which read as infeasible: the reference and
+# daqp_direct said infeasible while four back-ends returned a point that satisfies every row.
+BAND = ICBFProblem(
+    p=[
+        [-10272461.019257564, 12592315.645568933, 20940737.554586288],
+        [10272461.019257564, -12592315.645568933, -20940737.554586288],
+        [3.048665741347035e-07, 4.738578124141237e-08, -7.045114988177948e-08],
+    ],
+    q=[-1.548972968624494e150, 6.162035124556474e149, -1.6219829258982843e150],
+    v_lb=[-np.inf, -7.443839386968585e156, -2.9770621808468734e156],
+    v_ub=[9.644013818760349e156, np.inf, 2.4686997911204646e156],
+    slack_weight=12.396387681873795,
+)
+
+
+def test_a_feasible_band_with_a_huge_box_is_found_feasible() -> None:
+    assert solvers.hard_feasible(BAND)
+    ref = reference_solution(BAND)
+    assert ref.feasible  # (not trusted: at ‖v‖ ~ 1e142 its KKT residual is not meaningful)
+    counts = FuzzCounts()
+    with silenced_c_stdout(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name in solvers.available_solvers():
+            if name == "closed_form":
+                continue
+            sol = solve(BAND, name)
+            assert sol.status is not solvers.Status.INFEASIBLE, (name, sol.message)
+            check_solution(name, BAND, sol, ref, counts)
     assert counts.failures() == 0, _report(counts)

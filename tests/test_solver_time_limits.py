@@ -149,7 +149,7 @@ def test_native_time_limit_is_declared_where_the_solver_has_one() -> None:
         backend = solvers.get_backend(name)
         native = bool(getattr(backend, "native_time_limit", False))
         if name in ("quadprog", "piqp", "proxqp"):
-            assert not native, name  # no option of their own: run in a worker thread
+            assert not native, name  # no option of their own: run in a worker process
         elif name in TIME_LIMIT_OPTIONS or name in (
             "closed_form",
             "daqp_direct",
@@ -179,7 +179,7 @@ def test_gil_holding_backend_runs_in_a_worker_process(name) -> None:
     assert sol.status is Status.SOLVED
     np.testing.assert_allclose(sol.v, [1.0, 0.5], atol=1e-6)
     worker = worker_for(name)
-    assert worker._process is not None and worker._process.is_alive()
+    assert worker._process is not None and worker._process.isprocess_alive()
     solvers.reset_solver_state()
     assert worker._process is None
 
@@ -207,3 +207,112 @@ def test_worker_process_past_its_limit_is_killed_and_replaced() -> None:
     finally:
         solvers.registry._BACKENDS.pop(backend.name)
         solvers.reset_solver_state()
+
+
+# quadprog (Goldfarb-Idnani) loops without end on this: two equal rows of norm ~6e149.
+QUADPROG_LOOP = ICBFProblem(
+    p=[
+        [6.1680861050293915e149, -7.734161559841127e148],
+        [6.1680861050293915e149, -7.734161559841127e148],
+        [-2.1153761717341917, 0.4202130337583965],
+        [-0.7004190412068755, -1.3708929070085272],
+    ],
+    q=[0.7314898992687191, 2.1405926199313208, -1.1142285766436433, 1.2765432898785936],
+    v_lb=[-23.848672641997847, -32.35134929634695],
+    v_ub=[29.108213743387847, 38.513232453109815],
+    slack_weight=529.583986176925,
+)
+
+
+def test_looping_quadprog_is_stopped_and_releases_the_cpu() -> None:
+    if "quadprog" not in solvers.available_solvers():
+        pytest.skip("quadprog not installed")
+    from solvers.isolation import worker_for
+
+    assert solvers.get_backend("quadprog").isolation == "process"
+    easy = ICBFProblem([[1.0, 0.0], [0.0, 1.0]], [1.0, 0.5])
+    assert solve(easy, "quadprog", time_limit=30.0).status is Status.SOLVED
+    worker = worker_for("quadprog")
+    process = worker._process
+    assert process is not None and process.isprocess_alive()
+    threads = threading.active_count()
+    start = time.perf_counter()
+    sol = solve(QUADPROG_LOOP, "quadprog", time_limit=0.3)
+    elapsed = time.perf_counter() - start
+    assert sol.status is Status.TIME_LIMIT and sol.fallback, sol.message
+    assert elapsed < 0.3 + 0.5
+    # the solve was ended, not abandoned: its process is gone and no thread was left behind
+    process.join(2.0)
+    assert not process.isprocess_alive() and process.exitcode is not None
+    assert worker._process is None
+    assert threading.active_count() <= threads  # (a thread of an earlier test may end meanwhile)
+    cpu = time.process_time()
+    time.sleep(0.3)
+    assert time.process_time() - cpu < 0.1  # nothing of the call spins in this process
+    # and the next call starts a fresh worker that answers
+    assert solve(easy, "quadprog", time_limit=30.0).status is Status.SOLVED
+    assert worker._process is not None and worker._process.pid != process.pid
+
+
+@pytest.mark.skipif(
+    "fork" not in __import__("multiprocessing").get_all_start_methods(),
+    reason="the worker is forked",
+)
+def test_run_in_process_returns_raises_and_kills_on_time_out() -> None:
+    import math
+
+    from solvers.isolation import _CALL_WORKERS, run_in_process
+
+    try:
+        assert run_in_process("test-calls", math.sqrt, (9.0,), 30.0) == (True, 3.0)
+        with pytest.raises(RuntimeError, match="ValueError"):
+            run_in_process("test-calls", math.sqrt, (-1.0,), 30.0)
+        worker = _CALL_WORKERS["test-calls"]
+        process = worker._process
+        start = time.perf_counter()
+        assert run_in_process("test-calls", time.sleep, (30.0,), 0.2) == (False, None)
+        assert time.perf_counter() - start < 0.2 + 0.5
+        process.join(2.0)
+        assert process.exitcode is not None and worker._process is None
+        with pytest.raises(RuntimeError, match="serves calls only"):
+            worker.solve(ICBFProblem([[1.0]], [1.0]), {}, 30.0)
+    finally:
+        solvers.reset_solver_state()
+
+
+def test_a_worker_process_dies_with_its_parent_in_the_middle_of_a_call(tmp_path) -> None:
+    """A parent killed (SIGKILL) while its isolation worker runs a call that would not
+    end by itself leaves no worker behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from helpers import process_alive
+
+    pid_file = tmp_path / "worker.pid"
+    code = f"""
+import time
+from solvers.isolation import ProcessWorker
+worker = ProcessWorker("spin", backend=False)
+worker._start()
+open({str(pid_file)!r}, "w").write(str(worker.pid))
+worker.call(time.sleep, (600.0,), 600.0)
+"""
+    parent = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        deadline = time.monotonic() + 60
+        while not pid_file.exists() or not pid_file.read_text():
+            assert time.monotonic() < deadline, "the worker did not start"
+            time.sleep(0.05)
+        worker = int(pid_file.read_text())
+        os.kill(worker, 0)  # alive, in the middle of its call
+        time.sleep(0.3)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while process_alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not process_alive(worker), "the isolation worker outlived its parent"
+    finally:
+        parent.kill()

@@ -60,7 +60,6 @@ CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared")
 step's finiteness tests need IEEE NaN and inf."""
 
 
-_HAS_FLAGS = hasattr(filter_result, "MODEL_ERROR")
 _DOMAIN = float(getattr(filter_module, "DOMAIN_LIMIT", np.inf))
 """|entries| of x and u beyond which the numpy filter's own fallback answers."""
 
@@ -308,10 +307,9 @@ class CompiledFilter:
         """The result of a step whose model value was NaN/inf, with the numpy filter's
         model-error flag where ``FilterResult`` has flags."""
         v, h, p, q, phi = parts
-        extra = {"flags": (filter_result.MODEL_ERROR,)} if _HAS_FLAGS else {}
         return FilterResult(
             u_next, v, h, p.reshape(1, self.m), q, phi, sol,
-            time.perf_counter() - start, guarded, **extra,
+            time.perf_counter() - start, guarded, (filter_result.MODEL_ERROR,),
         )  # fmt: skip
 
     def step_many(

@@ -44,8 +44,14 @@ def vector_env_states(env: VectorEnv) -> np.ndarray:
         When a sub-env has no ``state`` (or it is None) or the states are not finite
         1-D arrays of one length.
     """
+    get_attr = getattr(env, "get_attr", None)  # SyncVectorEnv and AsyncVectorEnv have it
+    if get_attr is None:
+        raise ProblemError(
+            f"{type(env).__name__} has no get_attr; pass state_fn(env) -> X (N, n) to "
+            "SafeVectorActionWrapper"
+        )
     try:
-        states = env.get_attr("state")
+        states = get_attr("state")
     except AttributeError as err:
         raise ProblemError(
             "state_fn=None reads every sub-env's 'state' attribute, but the vector env "
@@ -137,7 +143,7 @@ class SafeVectorActionWrapper(VectorActionWrapper):
         return self._last_result
 
     def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+        self, *, seed: Any = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         """Start afresh the held inputs of the sub-envs being reset (all of them, or
         ``options["reset_mask"]``), then reset the inner env."""

@@ -1,7 +1,9 @@
 """cvxpy back-end: the problem is built once per structure with Parameters, re-solved per call.
 
 Many users model their filter QPs in cvxpy; this back-end shows what that
-costs and serves as an independent cross-check of the explicit matrices.
+costs and serves as an independent cross-check of the explicit matrices. With
+Clarabel (the default) every answer goes through the active-set polish
+(``solvers.polish``), as the ``clarabel`` back-end's does.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import cvxpy as cp
 import numpy as np
 
 from .._finalize import finalize
+from ..polish import polished_answer
 from ..problem import ICBFProblem
 from ..registry import register
 from ..solution import ICBFSolution
@@ -123,6 +126,8 @@ class CvxpyBackend:
         except Exception as exc:  # a raising back-end is a failed solve, not a crash
             w, message = None, f"cvxpy raised {type(exc).__name__}: {exc}"
         elapsed = time.perf_counter() - start
+        if settings.get("solver") == "CLARABEL":
+            return polished_answer(problem, w, self.name, elapsed, message)
         return finalize(problem, w, self.name, elapsed, message=message)
 
 

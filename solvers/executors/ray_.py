@@ -7,9 +7,9 @@ imported only here, when the executor first runs, so ``import solvers`` stays ch
 
 [choice] The tasks run on ``workers`` long-lived actors (``TaskRunner``), one task at
 a time each, not as one Ray task per spec. A call to a running actor skips Ray's
-per-task scheduling and worker lease: on 2 cores an empty task costs about 0.8 ms
-through an actor against about 2 ms as a Ray task, which is 10–20 % of a datagen
-shard or a verification chunk (``bench/scale_out.py``, docs/scale-out.md). Each actor
+per-task scheduling and worker lease: on 2 idle cores an empty task costs 1.2–1.9 ms
+through an actor against 2.6–2.7 ms as a Ray task, which was 10–20 % of a small
+datagen shard or verification chunk (``bench/scale_out.py``, docs/scale-out.md). Each actor
 reserves ``threads_per_worker`` CPUs for its life (default: the cluster's CPUs divided
 by the workers, at least 1 and at most one node's CPUs), is spread over the nodes
 (``scheduling_strategy="SPREAD"``), and runs with that many torch and BLAS threads,

@@ -24,11 +24,19 @@ things are counted, all of which should be zero:
     an optimal status where the reference finds the problem infeasible;
 ``raised``
     an exception other than a documented ``ProblemError`` (bad data, or
-    ``closed_form`` asked for more than one row).
+    ``closed_form`` asked for more than one row);
+``over_time_limit``
+    a ``solve`` call that returned more than ``TIME_LIMIT_GRACE`` after its
+    ``time_limit`` (the wall time of every call is measured; the largest per
+    back-end is kept as ``max_call_s``).
 
 Bad-input trials put NaN, ±inf, huge (1e300) and tiny (1e-300) values into one
 argument of ``ICBFProblem`` or ``solve``; the only allowed outcome besides a
 well-formed solution is ``ProblemError``.
+
+``fuzz_chunk`` runs trials ``start … start + size − 1`` of a seeded plan from
+their own generator (``default_rng([seed, chunk])``), so a long fuzz can be
+split into chunks that run in any order, on any worker, and be resumed.
 """
 
 from __future__ import annotations
@@ -53,10 +61,12 @@ __all__ = [
     "DISHONEST_ERROR",
     "FUZZ_KKT_TOL",
     "FuzzCounts",
+    "TIME_LIMIT_GRACE",
     "agreement_tol",
     "bad_input_case",
     "bad_input_trial",
     "check_solution",
+    "fuzz_chunk",
     "random_problem",
     "run_fuzz",
     "trial",
@@ -73,16 +83,17 @@ DISHONEST_ERROR = 1e-5
 """Error (as in ``agreement_tol``) beyond which a claim that also fails the KKT check
 counts as dishonest rather than as a disagreement (the solver study's accuracy bar)."""
 
-COUNTS = (
-    "trials",
-    "optimal",
-    "within_tolerance",
-    "nan",
-    "dishonest",
-    "disagree",
-    "wrong_infeasible",
-    "raised",
-)
+TIME_LIMIT_GRACE = 0.25
+"""Seconds past its ``time_limit`` after which a ``solve`` call counts as over the limit: a
+native limit is checked once per iteration, a failed solve is labelled by one small LP
+(``hard_feasible``) after it, and a worker process killed on time-out is restarted by the
+next call (docs/reliability.md, "Time limits"); on a shared machine a call may also wait
+for a core."""
+
+FAILURES = ("nan", "dishonest", "disagree", "wrong_infeasible", "raised", "over_time_limit")
+"""The counts that should all be zero."""
+
+COUNTS = ("trials", "optimal", "within_tolerance", *FAILURES)
 
 
 def agreement_tol(name: str) -> float:
@@ -98,6 +109,7 @@ class FuzzCounts:
     counts: dict[str, dict[str, int]] = field(default_factory=dict)
     examples: list[tuple[str, str, str, str]] = field(default_factory=list)
     keep: int = 20
+    max_call_s: dict[str, float] = field(default_factory=dict)
 
     def add(self, name: str, kind: str, problem: Any = None, message: str = "") -> None:
         row = self.counts.setdefault(name, dict.fromkeys(COUNTS, 0))
@@ -105,23 +117,57 @@ class FuzzCounts:
         if kind not in ("trials", "optimal") and len(self.examples) < self.keep:
             self.examples.append((kind, name, _describe(problem), message[:300]))
 
+    def timed(self, name: str, seconds: float) -> None:
+        """Record the wall time (s) of one ``solve`` call of back-end ``name``."""
+        self.max_call_s[name] = max(self.max_call_s.get(name, 0.0), float(seconds))
+
     def total(self, kind: str) -> int:
         """Sum of one count over every back-end."""
-        return sum(row[kind] for row in self.counts.values())
+        return sum(row.get(kind, 0) for row in self.counts.values())
 
     def failures(self) -> int:
-        """Every count that should be zero, summed."""
-        return sum(
-            self.total(k) for k in ("nan", "dishonest", "disagree", "wrong_infeasible", "raised")
-        )
+        """Every count that should be zero (``FAILURES``), summed."""
+        return sum(self.total(k) for k in FAILURES)
+
+    def merge(self, other: FuzzCounts) -> None:
+        """Add ``other``'s counts, examples (up to ``keep``) and largest call times to these."""
+        for name, row in other.counts.items():
+            mine = self.counts.setdefault(name, dict.fromkeys(COUNTS, 0))
+            for kind, value in row.items():
+                mine[kind] = mine.get(kind, 0) + int(value)
+        room = max(self.keep - len(self.examples), 0)
+        self.examples.extend(other.examples[:room])
+        for name, seconds in other.max_call_s.items():
+            self.timed(name, seconds)
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: ``{"counts": {...}, "totals": {...}, "examples": [...]}``."""
+        """JSON-ready: ``{"counts", "totals", "max_call_s", "examples"}``."""
         return {
             "counts": self.counts,
             "totals": {k: self.total(k) for k in COUNTS},
+            "max_call_s": {k: round(v, 4) for k, v in sorted(self.max_call_s.items())},
             "examples": [list(e) for e in self.examples],
         }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], keep: int = 20) -> FuzzCounts:
+        """The counts ``as_dict`` wrote (e.g. read back from a JSON file to resume).
+
+        Raises
+        ------
+        ProblemError
+            If ``data`` lacks ``counts`` or a row is not a mapping of ints.
+        """
+        try:
+            counts = {
+                str(name): {str(k): int(v) for k, v in row.items()}
+                for name, row in data["counts"].items()
+            }
+            examples = [tuple(str(x) for x in e) for e in data.get("examples", [])]
+            times = {str(k): float(v) for k, v in data.get("max_call_s", {}).items()}
+        except (KeyError, AttributeError, TypeError, ValueError) as exc:
+            raise ProblemError(f"data is not a FuzzCounts.as_dict() mapping: {exc}") from exc
+        return cls(counts, examples[:keep], keep, times)  # type: ignore[arg-type]
 
 
 def _describe(problem: Any) -> str:
@@ -259,11 +305,13 @@ def run_fuzz(
     bad_input_every: int = 10,
     time_limit: float = 1.0,
     progress: Callable[[int], None] | None = None,
+    grace: float = TIME_LIMIT_GRACE,
 ) -> tuple[FuzzCounts, float]:
     """Draw ``n_problems`` problems (seeded) and check every back-end on each.
 
     Every ``bad_input_every``-th trial is a bad-input trial instead. Returns
-    the counts and the wall time (s). ``progress`` is called with 1 per trial.
+    the counts and the wall time (s). ``progress`` is called with 1 per trial;
+    ``grace`` (s) is how late a call may return before it counts as over its limit.
     """
     names = list(available_solvers() if solvers is None else solvers)
     rng = np.random.default_rng(seed)
@@ -273,16 +321,78 @@ def run_fuzz(
         warnings.simplefilter("ignore")
         for i in range(n_problems):
             if bad_input_every and i % bad_input_every == bad_input_every - 1:
-                bad_input_trial(rng, names, counts, time_limit)
+                bad_input_trial(rng, names, counts, time_limit, grace)
             else:
-                trial(random_problem(rng), names, counts, time_limit)
+                trial(random_problem(rng), names, counts, time_limit, grace)
             if progress is not None:
                 progress(1)
     return counts, time.perf_counter() - start
 
 
-def trial(problem: ICBFProblem, names: list[str], counts: FuzzCounts, time_limit: float) -> None:
-    """Solve ``problem`` with every back-end in ``names`` and count against the reference."""
+def fuzz_chunk(spec: dict[str, Any]) -> dict[str, Any]:
+    """Run one chunk of a seeded fuzz plan; a module-level task for ``solvers.executors``.
+
+    Parameters
+    ----------
+    spec : dict
+        ``seed`` and ``chunk`` (the generator is ``default_rng([seed, chunk])``),
+        ``start`` and ``size`` (the trials' global indices: trial ``i`` is a
+        bad-input trial when ``i % bad_input_every == bad_input_every − 1``),
+        ``solvers`` (names), ``bad_input_every`` (0: none), ``time_limit`` (s)
+        and optionally ``grace`` (s, default ``TIME_LIMIT_GRACE``).
+
+    Returns
+    -------
+    dict
+        ``FuzzCounts.as_dict()`` of the chunk, with its ``size`` and ``wall_s``.
+
+    Notes
+    -----
+    ``reset_solver_state()`` runs first, so a chunk's answers do not depend on
+    what its worker solved before (osqp_direct's warm start).
+    """
+    from ..registry import reset_solver_state
+    from .measure import silenced_c_stdout
+
+    for key in ("seed", "chunk", "start", "size", "solvers", "bad_input_every", "time_limit"):
+        if key not in spec:
+            raise ProblemError(f"spec must have a {key!r} entry, got keys {sorted(spec)}")
+    size, start, every = int(spec["size"]), int(spec["start"]), int(spec["bad_input_every"])
+    if size < 1 or start < 0 or every < 0:
+        raise ProblemError(
+            f"spec needs size >= 1, start >= 0, bad_input_every >= 0, got {size}, {start}, {every}"
+        )
+    names = list(spec["solvers"])
+    time_limit = spec["time_limit"]
+    grace = float(spec.get("grace", TIME_LIMIT_GRACE))
+    rng = np.random.default_rng([int(spec["seed"]), int(spec["chunk"])])
+    counts = FuzzCounts()
+    reset_solver_state()
+    begin = time.perf_counter()
+    with silenced_c_stdout(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for i in range(start, start + size):
+            if every and i % every == every - 1:
+                bad_input_trial(rng, names, counts, time_limit, grace)
+            else:
+                trial(random_problem(rng), names, counts, time_limit, grace)
+    out = counts.as_dict()
+    out.update(size=size, wall_s=round(time.perf_counter() - begin, 3))
+    return out
+
+
+def trial(
+    problem: ICBFProblem,
+    names: list[str],
+    counts: FuzzCounts,
+    time_limit: float | None,
+    grace: float = TIME_LIMIT_GRACE,
+) -> None:
+    """Solve ``problem`` with every back-end in ``names`` and count against the reference.
+
+    Each call's wall time is recorded (``FuzzCounts.timed``); one that returns
+    more than ``grace`` seconds after ``time_limit`` counts as ``over_time_limit``.
+    """
     try:
         ref = reference_solution(problem)
     except Exception as exc:  # the reference itself failed: a finding, not a crash
@@ -290,8 +400,21 @@ def trial(problem: ICBFProblem, names: list[str], counts: FuzzCounts, time_limit
         return
     for name in names:
         counts.add(name, "trials")
+        start, cpu = time.perf_counter(), time.thread_time()
         try:
-            sol = solve(problem, name, time_limit=time_limit)
+            try:
+                sol = solve(problem, name, time_limit=time_limit)
+            finally:
+                seconds = time.perf_counter() - start
+                counts.timed(name, seconds)
+                if time_limit is not None and seconds > time_limit + grace:
+                    # the CPU time of this thread tells a slow call from one that waited
+                    # for a core (a worker process's CPU time is not in it)
+                    note = (
+                        f"{seconds:.3f} s wall, {time.thread_time() - cpu:.3f} s CPU in the "
+                        f"calling thread, limit {time_limit} s"
+                    )
+                    counts.add(name, "over_time_limit", problem, note)
         except ProblemError as exc:
             if not (name == "closed_form" and not problem.closed_form_applies):
                 counts.add(name, "raised", problem, f"ProblemError: {exc}")
@@ -303,7 +426,11 @@ def trial(problem: ICBFProblem, names: list[str], counts: FuzzCounts, time_limit
 
 
 def bad_input_trial(
-    rng: np.random.Generator, names: list[str], counts: FuzzCounts, time_limit: float
+    rng: np.random.Generator,
+    names: list[str],
+    counts: FuzzCounts,
+    time_limit: float | None,
+    grace: float = TIME_LIMIT_GRACE,
 ) -> None:
     """Build a problem from ``bad_input_case``: a ProblemError, or an accepted problem
     that is then solved and checked like any other trial."""
@@ -317,4 +444,4 @@ def bad_input_trial(
         counts.add("ICBFProblem", "raised", kwargs, f"{type(exc).__name__}: {exc}")
         return
     counts.add("ICBFProblem", "trials")
-    trial(problem, names, counts, time_limit)
+    trial(problem, names, counts, time_limit, grace)

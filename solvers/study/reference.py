@@ -32,7 +32,7 @@ from scipy.optimize import nnls
 from ..closed_form import P_NORM_EPS, closed_form_slack
 from ..exceptions import ProblemError
 from ..fallback import NULL_ROW_Q_TOL, hard_feasible
-from ..isolation import run_in_thread
+from ..isolation import run_in_process, run_in_thread
 from ..problem import ICBFProblem, QPMatrices
 
 __all__ = [
@@ -210,12 +210,23 @@ def _closed_form_w(problem: ICBFProblem) -> np.ndarray | None:
 
 
 REFERENCE_TIME_LIMIT = 10.0
-"""Seconds a reference candidate may take (an abandoned call runs on in its thread)."""
+"""Seconds a reference candidate may take (an abandoned quadprog call's worker process is
+killed; another candidate's abandoned call runs on in its thread)."""
+
+
+def _qpsolvers_x(name: str, qp: Any, settings: dict[str, Any]) -> np.ndarray | None:
+    """``qpsolvers.solve_problem(qp, solver=name, **settings).x`` (None when not found)."""
+    import warnings
+
+    import qpsolvers
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = qpsolvers.solve_problem(qp, solver=name, **settings)
+    return result.x if result.found else None
 
 
 def _tight_solve(problem: ICBFProblem, name: str) -> np.ndarray | None:
-    import warnings
-
     import qpsolvers
 
     from ..backends import clarabel_, daqp_, quadprog_
@@ -232,21 +243,22 @@ def _tight_solve(problem: ICBFProblem, name: str) -> np.ndarray | None:
 
         P, G = sp.csc_matrix(P), sp.csc_matrix(G)
     qp = qpsolvers.Problem(P, mats.c, G, mats.h, None, None, lb, ub)
-
-    def run() -> Any:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return qpsolvers.solve_problem(qp, solver=name, **settings)
-
     try:
         # quadprog can loop without end on a few degenerate problems: a candidate that
-        # does not answer within REFERENCE_TIME_LIMIT is not the reference either
-        finished, result = run_in_thread(run, REFERENCE_TIME_LIMIT)
+        # does not answer within REFERENCE_TIME_LIMIT is not the reference either, and
+        # quadprog runs in a worker process that is then terminated (a thread would spin on)
+        if name == "quadprog":
+            finished, x = run_in_process(
+                "reference-quadprog", _qpsolvers_x, (name, qp, settings), REFERENCE_TIME_LIMIT
+            )
+        else:
+            finished, x = run_in_thread(
+                lambda: _qpsolvers_x(name, qp, settings), REFERENCE_TIME_LIMIT
+            )
     except Exception:  # a candidate that raises simply is not the reference
         return None
     if not finished:
         return None
-    x = result.x if result.found else None
     if x is None or x.shape != (problem.n_vars,) or not np.all(np.isfinite(x)):
         return None
     return np.asarray(x, dtype=float)

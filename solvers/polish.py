@@ -1,0 +1,192 @@
+"""Active-set polish: turn an approximate optimum into the exact one, or say why not.
+
+Interior-point and first-order back-ends (Clarabel, cvxpy's Clarabel, PIQP)
+stop at a point that is optimal to their tolerance. On a degenerate problem
+(two nearly opposite rows through the origin: a thin wedge) such a point can
+lie on both rows within ``KKT_ACTIVE_TOL`` and be stationary with large,
+nearly cancelling multipliers, so the honesty rule accepts it although it is
+several 1e-6 from the optimum (docs/reliability.md). The polish settles that
+by solving the problem exactly on the active set the point suggests.
+
+For the QP in qpsolvers' form (``solvers.problem.QPMatrices``; here ``P`` is
+diagonal and positive)::
+
+    minimize ½ wᵀPw + cᵀw   subject to  a_jᵀw ≤ b_j   (rows of G, and the finite box sides)
+
+with every constraint normalised to ``‖a_j‖ = 1``, a guess ``A`` of the active
+set gives the equality-constrained problem whose KKT system is::
+
+    P w + c + A_Aᵀ λ = 0,    A_A w = b_A.
+
+In ``y = P^½ w`` (``B = A_A P^{-½}``, ``y₀ = −P^{-½} c``) it reads ``y − y₀ + Bᵀλ = 0``,
+``B y = b_A``: ``y = y₀ + B⁺ (b_A − B y₀)`` and ``λ = (Bᵀ)⁺ (y₀ − y)``, both by
+least squares on ``B`` itself (not on the worse-conditioned ``B Bᵀ``). ``w`` is the optimum of the
+QP exactly when it also satisfies every constraint outside ``A`` and ``λ ≥ 0``
+(Nocedal & Wright, *Numerical Optimization*, 2nd ed., Thm. 16.4 and §16.5, the
+active-set method this iterates). Starting from the constraints within
+``POLISH_ACTIVE_TOL`` of the back-end's point, nearest first and each only if
+it is linearly independent of those already in (an optimum always has an
+active set with independent rows and λ ≥ 0), a constraint with a negative
+multiplier leaves ``A`` and the most violated one outside joins it, for at most
+``2·(number of constraints) + 4`` rounds. Tiny hard rows (``‖p_i‖² ≤
+P_NORM_EPS``) count as ``p_i = 0`` (as everywhere in the library) and are left
+out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._finalize import finalize
+from .closed_form import P_NORM_EPS
+from .problem import ICBFProblem
+from .solution import ICBFSolution
+
+__all__ = [
+    "POLISH_ACTIVE_TOL",
+    "POLISH_DUAL_TOL",
+    "POLISH_PRIMAL_TOL",
+    "polish",
+    "polished_answer",
+]
+
+POLISH_ACTIVE_TOL = 1e-6
+"""Distance (relative to ``1 + ‖w‖∞``) within which a constraint starts in the active set."""
+
+POLISH_PRIMAL_TOL = 1e-10
+"""Distance (relative to ``1 + ‖w‖∞``) by which the polished point may violate a constraint
+or miss an active one (round-off of the small linear solves)."""
+
+INDEPENDENCE_TOL = 1e-9
+"""Smallest singular value of the active unit rows below which a row counts as dependent on
+the others (a duplicated row, or one of three through a point in two dimensions)."""
+
+POLISH_DUAL_TOL = 1e-10
+"""Multiplier (relative to ``1 + max(‖Pw + c‖∞, max λ)``) below which λ counts as negative."""
+
+
+def _constraints(problem: ICBFProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Every constraint of ``problem.matrices()`` as unit-norm rows ``a_jᵀw ≤ b_j``."""
+    mats = problem.matrices()
+    n = mats.P.shape[0]
+    rows = [mats.G]
+    rhs = [mats.h]
+    # rows of G: (-p_i, -e_soft) w ≤ -q_i; a hard row with ‖p_i‖² ≤ P_NORM_EPS counts as p = 0
+    keep = np.ones(mats.G.shape[0], dtype=bool)
+    hard = ~problem.soft
+    keep[hard] = np.einsum("ij,ij->i", problem.p[hard], problem.p[hard]) > P_NORM_EPS
+    rows[0], rhs[0] = mats.G[keep], mats.h[keep]
+    eye = np.eye(n)
+    lo, hi = np.isfinite(mats.lb), np.isfinite(mats.ub)
+    rows += [-eye[lo], eye[hi]]
+    rhs += [-mats.lb[lo], mats.ub[hi]]
+    a, b = np.vstack(rows), np.concatenate(rhs)
+    norms = np.linalg.norm(a, axis=1)
+    return a / norms[:, None], b / norms
+
+
+def _independent(a: np.ndarray, active: set[int], j: int) -> bool:
+    """Whether unit row ``a_j`` is linearly independent of the rows in ``active``
+    (smallest singular value of the stacked rows above ``INDEPENDENCE_TOL``)."""
+    rows = a[sorted(active) + [j]]
+    if rows.shape[0] > rows.shape[1]:
+        return False
+    return bool(np.linalg.svd(rows, compute_uv=False)[-1] > INDEPENDENCE_TOL)
+
+
+def polish(problem: ICBFProblem, w: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """The exact optimum near ``w`` (n_vars,), or ``(None, why)`` when the polish cannot find it.
+
+    Parameters
+    ----------
+    problem : ICBFProblem
+        The QP the back-end solved (its ``matrices()``).
+    w : array (n_vars,)
+        The back-end's decision vector ``(v, s)``; finite.
+
+    Returns
+    -------
+    (array or None, str)
+        The polished ``w`` and ``''``, or None and the reason (a round that
+        found no consistent point, a violated constraint that depends on the
+        active ones, or no settled active set).
+    """
+    mats = problem.matrices()
+    d = np.diag(mats.P).astype(float)
+    if not np.all(d > 0) or not np.all(np.isfinite(d)):
+        return None, "the objective is not a positive diagonal quadratic"
+    w = np.asarray(w, dtype=float).reshape(-1)
+    if w.shape != (d.size,) or not np.all(np.isfinite(w)):
+        return None, f"the point has shape {w.shape} or is not finite"
+    a, b = _constraints(problem)
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return None, "a constraint is not finite after normalisation"
+    c = mats.c
+    with np.errstate(over="ignore", invalid="ignore"):
+        gap = b - a @ w
+    if not np.all(np.isfinite(gap)):
+        return None, "the constraint residuals overflow"
+    near = np.flatnonzero(gap <= POLISH_ACTIVE_TOL * (1.0 + float(np.abs(w).max(initial=0.0))))
+    active_set: set[int] = set()
+    for j in near[np.argsort(gap[near], kind="stable")].tolist():
+        if _independent(a, active_set, j):
+            active_set.add(j)
+    rounds = 2 * a.shape[0] + 4
+    root = np.sqrt(d)
+    y0 = -c / root  # the unconstrained minimiser, in y = P^½ w
+    for _ in range(rounds):
+        idx = np.array(sorted(active_set), dtype=int)
+        if idx.size:
+            bmat = a[idx] / root  # the active rows in y
+            y = y0 + np.linalg.lstsq(bmat, b[idx] - bmat @ y0, rcond=None)[0]
+            lam = np.linalg.lstsq(bmat.T, y0 - y, rcond=None)[0]
+        else:
+            y, lam = y0, np.zeros(0)
+        x = y / root
+        if not np.all(np.isfinite(x)):
+            return None, "the active-set system has no finite solution"
+        scale = 1.0 + float(np.abs(x).max(initial=0.0))
+        if idx.size and float(np.abs(a[idx] @ x - b[idx]).max()) > POLISH_PRIMAL_TOL * scale:
+            return None, f"the active constraints {idx.tolist()} admit no common point"
+        if lam.size:
+            grad = float(np.abs(d * x + c).max(initial=0.0))
+            dual_tol = POLISH_DUAL_TOL * (1.0 + max(grad, float(np.abs(lam).max())))
+            worst = int(np.argmin(lam))
+            if lam[worst] < -dual_tol:
+                active_set.discard(int(idx[worst]))
+                continue
+        viol = a @ x - b
+        viol[idx] = -np.inf
+        j = int(np.argmax(viol)) if viol.size else -1
+        if j >= 0 and viol[j] > POLISH_PRIMAL_TOL * scale:
+            if not _independent(a, active_set, j):
+                return None, f"constraint {j} is violated but depends on the active ones"
+            active_set.add(j)
+            continue
+        return x, ""
+    return None, f"the active set did not settle in {rounds} rounds"
+
+
+def polished_answer(
+    problem: ICBFProblem, w: np.ndarray | None, name: str, elapsed: float, message: str = ""
+) -> ICBFSolution:
+    """``finalize`` of the polished ``w`` (``solvers.polish``), or an honest failure.
+
+    A point the honesty rule rejects keeps that verdict. A point it would accept
+    is replaced by the exact optimum of its active set; where the polish finds
+    none, the claim cannot be confirmed to the back-end's 1e-6 agreement bar
+    and the answer is the fallback v with status ``solver-failed`` and the
+    reason in the message.
+    """
+    raw = finalize(problem, w, name, elapsed, message=message)
+    if not raw.optimal or w is None:
+        return raw
+    exact, why = polish(problem, np.asarray(w, dtype=float))
+    if exact is None:
+        note = f"{name} claimed an optimum the active-set polish could not confirm: {why}"
+        return finalize(problem, None, name, elapsed, message=note)
+    sol = finalize(problem, exact, name, elapsed, message=message)
+    if not sol.optimal:
+        note = f"{name}'s polished point failed the honesty rule ({sol.message})"
+        return finalize(problem, None, name, elapsed, message=note)
+    return sol
