@@ -179,7 +179,7 @@ def test_gil_holding_backend_runs_in_a_worker_process(name) -> None:
     assert sol.status is Status.SOLVED
     np.testing.assert_allclose(sol.v, [1.0, 0.5], atol=1e-6)
     worker = worker_for(name)
-    assert worker._process is not None and worker._process.isprocess_alive()
+    assert worker._process is not None and worker._process.is_alive()
     solvers.reset_solver_state()
     assert worker._process is None
 
@@ -234,7 +234,7 @@ def test_looping_quadprog_is_stopped_and_releases_the_cpu() -> None:
     assert solve(easy, "quadprog", time_limit=30.0).status is Status.SOLVED
     worker = worker_for("quadprog")
     process = worker._process
-    assert process is not None and process.isprocess_alive()
+    assert process is not None and process.is_alive()
     threads = threading.active_count()
     start = time.perf_counter()
     sol = solve(QUADPROG_LOOP, "quadprog", time_limit=0.3)
@@ -243,7 +243,7 @@ def test_looping_quadprog_is_stopped_and_releases_the_cpu() -> None:
     assert elapsed < 0.3 + 0.5
     # the solve was ended, not abandoned: its process is gone and no thread was left behind
     process.join(2.0)
-    assert not process.isprocess_alive() and process.exitcode is not None
+    assert not process.is_alive() and process.exitcode is not None
     assert worker._process is None
     assert threading.active_count() <= threads  # (a thread of an earlier test may end meanwhile)
     cpu = time.process_time()
