@@ -29,7 +29,7 @@ from gymnasium.vector import AutoresetMode, VectorActionWrapper, VectorEnv
 from solvers.exceptions import ProblemError
 
 from ..batch import BatchResult, filter_batch
-from .wrapper import clip_to_box
+from .wrapper import checked_box, clip_to_box
 
 __all__ = ["SafeVectorActionWrapper", "vector_env_states"]
 
@@ -107,22 +107,16 @@ class SafeVectorActionWrapper(VectorActionWrapper):
         filt: Any,
         state_fn: Callable[[VectorEnv], Any] | None = None,
     ) -> None:
-        space = getattr(env, "single_action_space", None)
-        if not isinstance(space, spaces.Box):
-            raise ProblemError(
-                "SafeVectorActionWrapper needs env.single_action_space to be a "
-                f"gymnasium.spaces.Box (a continuous input), got {space!r}"
-            )
-        if not hasattr(filt, "filter") or not hasattr(filt, "reset"):
-            raise ProblemError(
-                f"filt must be a safefilter.ICBFFilter (with filter() and reset()), got {filt!r}"
-            )
+        space, self._low, self._high = checked_box(
+            "SafeVectorActionWrapper",
+            "env.single_action_space",
+            getattr(env, "single_action_space", None),
+            filt,
+        )
         super().__init__(env)
         self.filt = filt
         self.state_fn = vector_env_states if state_fn is None else state_fn
         self._space: spaces.Box = space
-        self._low = np.asarray(space.low, dtype=float).reshape(-1)
-        self._high = np.asarray(space.high, dtype=float).reshape(-1)
         self._N = int(env.num_envs)
         m = self._low.size
         self._held = np.full((self._N, m), np.nan)

@@ -11,11 +11,30 @@ from gymnasium import spaces
 
 from solvers.exceptions import ProblemError
 
-__all__ = ["CLIP_TOLERANCE", "SafeActionWrapper", "clip_to_box", "env_state"]
+__all__ = ["CLIP_TOLERANCE", "SafeActionWrapper", "checked_box", "clip_to_box", "env_state"]
 
 CLIP_TOLERANCE = 1e-9
 """A filter input outside the box by at most this much (relative, 1 + |u|) is
 rounding: it is clipped without being reported as clipped."""
+
+
+def checked_box(
+    wrapper: str, name: str, space: Any, filt: Any
+) -> tuple[spaces.Box, np.ndarray, np.ndarray]:
+    """``space`` with its flattened ``low`` and ``high`` (m,), after checking that it is a
+    Box and that ``filt`` has ``filter`` and ``reset``; ``ProblemError`` naming ``name``
+    (the space's attribute) or ``filt`` otherwise."""
+    if not isinstance(space, spaces.Box):
+        raise ProblemError(
+            f"{wrapper} needs {name} to be a gymnasium.spaces.Box (a continuous input), "
+            f"got {name} = {space!r}"
+        )
+    if not hasattr(filt, "filter") or not hasattr(filt, "reset"):
+        raise ProblemError(
+            f"filt must be a safefilter.ICBFFilter (with filter() and reset()), got {filt!r}"
+        )
+    low = np.asarray(space.low, dtype=float).reshape(-1)
+    return space, low, np.asarray(space.high, dtype=float).reshape(-1)
 
 
 def clip_to_box(u: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, Any]:
@@ -101,22 +120,13 @@ class SafeActionWrapper(gymnasium.ActionWrapper):
         filt: Any,
         state_fn: Callable[[gymnasium.Env], Any] | None = None,
     ) -> None:
-        space = env.action_space
-        if not isinstance(space, spaces.Box):
-            raise ProblemError(
-                "SafeActionWrapper needs env.action_space to be a gymnasium.spaces.Box "
-                f"(a continuous input), got env.action_space = {space!r}"
-            )
-        if not hasattr(filt, "filter") or not hasattr(filt, "reset"):
-            raise ProblemError(
-                f"filt must be a safefilter.ICBFFilter (with filter() and reset()), got {filt!r}"
-            )
+        space, self._low, self._high = checked_box(
+            "SafeActionWrapper", "env.action_space", env.action_space, filt
+        )
         super().__init__(env)
         self.filt = filt
         self.state_fn = env_state if state_fn is None else state_fn
         self._space: spaces.Box = space
-        self._low = np.asarray(space.low, dtype=float).reshape(-1)
-        self._high = np.asarray(space.high, dtype=float).reshape(-1)
         centre = np.where(np.isfinite(self._low) & np.isfinite(self._high),
                           0.5 * (self._low + self._high), 0.0)  # fmt: skip
         self._centre = np.clip(centre, self._low, self._high)
