@@ -29,7 +29,7 @@ from gymnasium.vector import AutoresetMode, VectorActionWrapper, VectorEnv
 from solvers.exceptions import ProblemError
 
 from ..batch import BatchResult, filter_batch
-from .wrapper import checked_box, clip_to_box
+from .wrapper import box_centre, checked_box, clip_to_box
 
 __all__ = ["SafeVectorActionWrapper", "vector_env_states"]
 
@@ -133,7 +133,8 @@ class SafeVectorActionWrapper(VectorActionWrapper):
 
     @property
     def last_result(self) -> BatchResult | None:
-        """The ``BatchResult`` of the latest step (None before the first)."""
+        """The ``BatchResult`` of the latest step that filtered a row (None before the
+        first); its rows are the sub-envs not being reset at that step."""
         return self._last_result
 
     def reset(
@@ -168,7 +169,7 @@ class SafeVectorActionWrapper(VectorActionWrapper):
             )
         nominal = nominal.reshape(N, m)
         rows = np.flatnonzero(~self._resetting)
-        u = np.where(np.isfinite(nominal), nominal, 0.5 * (self._low + self._high))
+        u = np.where(np.isfinite(nominal), nominal, box_centre(self._low, self._high))
         status = np.full(N, "reset", dtype=object)
         guarded = np.zeros(N, dtype=bool)
         if rows.size:

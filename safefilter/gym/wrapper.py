@@ -11,7 +11,14 @@ from gymnasium import spaces
 
 from solvers.exceptions import ProblemError
 
-__all__ = ["CLIP_TOLERANCE", "SafeActionWrapper", "checked_box", "clip_to_box", "env_state"]
+__all__ = [
+    "CLIP_TOLERANCE",
+    "SafeActionWrapper",
+    "box_centre",
+    "checked_box",
+    "clip_to_box",
+    "env_state",
+]
 
 CLIP_TOLERANCE = 1e-9
 """A filter input outside the box by at most this much (relative, 1 + |u|) is
@@ -35,6 +42,13 @@ def checked_box(
         )
     low = np.asarray(space.low, dtype=float).reshape(-1)
     return space, low, np.asarray(space.high, dtype=float).reshape(-1)
+
+
+def box_centre(low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The box's centre (m,), 0 on an infinite side, moved into [low, high]: the input
+    that stands in for a non-finite one."""
+    finite = np.isfinite(low) & np.isfinite(high)
+    return np.clip(np.where(finite, 0.5 * (low + high), 0.0), low, high)
 
 
 def clip_to_box(u: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, Any]:
@@ -127,9 +141,7 @@ class SafeActionWrapper(gymnasium.ActionWrapper):
         self.filt = filt
         self.state_fn = env_state if state_fn is None else state_fn
         self._space: spaces.Box = space
-        centre = np.where(np.isfinite(self._low) & np.isfinite(self._high),
-                          0.5 * (self._low + self._high), 0.0)  # fmt: skip
-        self._centre = np.clip(centre, self._low, self._high)
+        self._centre = box_centre(self._low, self._high)
         self._last_applied: np.ndarray | None = None
         self._last_result: Any = None
         self._last_clipped = False
