@@ -19,7 +19,7 @@ from .closed_form import P_NORM_EPS
 from .problem import ICBFProblem
 from .tolerances import INFEASIBILITY_MARGIN
 
-__all__ = ["fallback_v", "hard_feasible", "null_rows", "NULL_ROW_Q_TOL"]
+__all__ = ["fallback_v", "hard_feasible", "null_rows", "null_rows_as_zero", "NULL_ROW_Q_TOL"]
 
 NULL_ROW_Q_TOL = 1e-6
 """q_i (scaled by 1 + |q_i|) above which a row with ‖p_i‖² ≤ P_NORM_EPS is unsatisfiable."""
@@ -33,6 +33,35 @@ def null_rows(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """
     pp = np.einsum("ij,ij->i", p, p)
     return (pp <= P_NORM_EPS) & (q > NULL_ROW_Q_TOL * (1.0 + np.abs(q)))
+
+
+def null_rows_as_zero(problem: ICBFProblem) -> ICBFProblem:
+    """``problem`` with every satisfiable hard null row read as ``0 ≥ min(q_i, 0)``.
+
+    A hard row with ``‖p_i‖² ≤ P_NORM_EPS`` counts as ``p_i = 0`` throughout the
+    library: it is unsatisfiable when ``q_i`` exceeds ``NULL_ROW_Q_TOL · (1 + |q_i|)``
+    (``null_rows``; such rows are kept, so the problem stays infeasible) and holds
+    for every v otherwise. ``solvers.solve`` hands every back-end this reading, so
+    that none honours a row such as ``2.3e-13 · v ≥ 1.6e-13`` (which asks for
+    v = 0.701) while another ignores it within its tolerance: the answers then
+    differ by far more than any tolerance. Soft rows are kept as they are: their
+    slack ``q_i − p_iᵀv`` is priced, however small ``p_i`` is. Returns ``problem``
+    itself when nothing changes.
+    """
+    p, q = problem.p, problem.q
+    pp = np.einsum("ij,ij->i", p, p)
+    if pp.min(initial=np.inf) > P_NORM_EPS:
+        return problem  # the hot path: no null row (one reduction, about 1 µs)
+    null = (pp <= P_NORM_EPS) & ~problem.soft
+    if not np.any(null):
+        return problem
+    null &= q <= NULL_ROW_Q_TOL * (1.0 + np.abs(q))
+    if not np.any(null & (np.any(p != 0.0, axis=1) | (q > 0.0))):
+        return problem
+    p, q = p.copy(), q.copy()
+    p[null] = 0.0
+    q[null] = np.minimum(q[null], 0.0)
+    return problem.with_data(p=p, q=q)
 
 
 def fallback_v(problem: ICBFProblem) -> np.ndarray:

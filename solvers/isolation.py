@@ -64,6 +64,10 @@ def _serve(conn: Any, parent_end: Any, name: str, load_backend: bool, parent_pid
     A request is ``("solve", problem, options)`` (back-end ``name``'s ``solve``)
     or ``("call", fn, args)`` (``fn(*args)``). The parent's end of the pipe is
     closed here, so the loop sees end-of-file and exits when the parent dies.
+    The worker's file descriptors 1 and 2 go to ``/dev/null``: what a solver prints
+    from C (PIQP warns on stderr about every row with two infinite sides) would
+    otherwise land in the middle of the caller's progress bar, and everything the
+    caller needs comes back through the pipe.
     """
     import warnings
 
@@ -72,9 +76,14 @@ def _serve(conn: Any, parent_end: Any, name: str, load_backend: bool, parent_pid
 
     tie_to_parent(parent_pid)
     parent_end.close()
+    _silence_output()
 
     warnings.simplefilter("ignore")
-    backend = get_backend(name) if load_backend else None
+    try:
+        backend = get_backend(name) if load_backend else None
+    except BaseException as exc:  # reported to the parent, which raises it (nothing is printed)
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
     conn.send(("ready", None))
     while True:
         try:
@@ -90,6 +99,20 @@ def _serve(conn: Any, parent_end: Any, name: str, load_backend: bool, parent_pid
                 conn.send(("ok", backend.solve(request[1], **request[2])))
         except BaseException as exc:  # reported to the parent, which makes it a fallback
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def _silence_output() -> None:
+    """Point file descriptors 1 and 2 of this process at ``/dev/null`` (where it can)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+    except OSError:
+        return
+    for fd in (1, 2):
+        try:
+            os.dup2(devnull, fd)
+        except OSError:
+            pass
+    os.close(devnull)
 
 
 ABANDON_WAIT_S = 0.05
@@ -141,7 +164,13 @@ class ProcessWorker:
         if not parent.poll(self.startup_s):
             proc.terminate()
             raise RuntimeError(f"worker for {self.name!r} did not start in {self.startup_s} s")
-        parent.recv()
+        try:
+            kind, value = parent.recv()
+        except (EOFError, OSError):
+            kind, value = "error", "it exited while starting"
+        if kind != "ready":
+            proc.join(1.0)
+            raise RuntimeError(f"worker for {self.name!r} failed to start: {value}")
         self._process, self._conn = proc, parent
 
     def stop(self, wait_s: float = 1.0) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 from ._finalize import certified
 from .certify import certify
 from .exceptions import ProblemError, SolverNotFoundError
+from .fallback import null_rows_as_zero
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
 
@@ -93,9 +94,25 @@ _loaded = False
 def _load() -> None:
     global _loaded
     if not _loaded:
-        from . import backends  # noqa: F401  (import registers what is installed)
+        from .backends import load_all
 
+        load_all()
         _loaded = True
+
+
+def _load_one(name: str) -> Backend | None:
+    """Import the adapter of built-in back-end ``name`` alone (``solvers/backends/NAME_.py``
+    registers itself); None when it is not built in or its solver is not installed.
+
+    So a filter that names its back-end, or takes the default, imports one solver
+    package, not all twelve (cvxpy, Clarabel, SCS, HiGHS, ... take over a second).
+    """
+    if name not in KNOWN_SOLVERS:
+        return None
+    from .backends import load
+
+    load(name)
+    return _BACKENDS.get(name)
 
 
 def available_solvers() -> list[str]:
@@ -107,6 +124,8 @@ def available_solvers() -> list[str]:
 def get_backend(name: str) -> Backend:
     """The back-end registered as ``name``; raises SolverNotFoundError naming the extra."""
     backend = _BACKENDS.get(name)
+    if backend is None:
+        backend = _load_one(name)
     if backend is not None:
         return backend
     _load()
@@ -124,10 +143,10 @@ def get_backend(name: str) -> Backend:
 
 
 def default_solver() -> str:
-    """The first installed of DEFAULT_SOLVER, osqp_direct, quadprog, clarabel."""
-    names = available_solvers()
+    """The first installed of DEFAULT_SOLVER, osqp_direct, quadprog, clarabel (else
+    closed_form); imports only the adapters it tries."""
     for name in _DEFAULT_ORDER:
-        if name in names:
+        if name in _BACKENDS or _load_one(name) is not None:
             return name
     return "closed_form"
 
@@ -272,7 +291,12 @@ def _deadline(time_limit: float | None) -> float:
 def _call(
     backend: Backend, problem: ICBFProblem, options: dict[str, Any], deadline: float
 ) -> ICBFSolution:
-    """``backend.solve`` within the deadline, whatever it does wrong turned into a fallback."""
+    """``backend.solve`` within the deadline, whatever it does wrong turned into a fallback.
+
+    The back-end is given ``null_rows_as_zero(problem)``: the library's reading of
+    hard rows with ``‖p_i‖² ≤ P_NORM_EPS``, the same for every back-end.
+    """
+    problem = null_rows_as_zero(problem)
     start = time.perf_counter()
     remaining = deadline - start
     if remaining <= 0.0:

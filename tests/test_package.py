@@ -56,6 +56,23 @@ def test_importing_core_packages_loads_neither_torch_nor_casadi() -> None:
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
 
+def test_a_filter_on_the_default_back_end_imports_that_solver_alone() -> None:
+    # one ICBFFilter step with the default QP back-end: DAQP is imported, none of the other
+    # eleven adapters nor their packages; available_solvers() then imports every one
+    code = (
+        "import sys, numpy as np, safefilter as sf, solvers; "
+        "veh = sf.Vehicle(); "
+        "f = sf.ICBFFilter(veh.dynamics, veh.analytic_barrier(), veh.tracking_law(), dt=0.1, "
+        "gamma=5.0, mode='qp'); "
+        "f.step(np.array([0.42, 0.55, np.pi]), np.array([0.2, 0.0])); "
+        "loaded = sorted(m for m in sys.modules if m.startswith('solvers.backends.')); "
+        "assert loaded == ['solvers.backends.daqp_direct_'], loaded; "
+        "assert not {'cvxpy', 'clarabel', 'scs', 'highspy', 'piqp'} & set(sys.modules); "
+        "assert len(solvers.available_solvers()) > 1, solvers.available_solvers()"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
 def _imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text())
     names: set[str] = set()

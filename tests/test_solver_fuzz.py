@@ -340,3 +340,170 @@ def test_a_feasible_band_with_a_huge_box_is_found_feasible() -> None:
             assert sol.status is not solvers.Status.INFEASIBLE, (name, sol.message)
             check_solution(name, BAND, sol, ref, counts)
     assert counts.failures() == 0, _report(counts)
+
+
+# Found by bench/fuzz_solvers.py. Row two has ‖p‖² = 5e-26 ≤ P_NORM_EPS and a q below the
+# null-row tolerance, so the library reads it as 0 ≥ 0 and the optimum is v ≈ 3.1e-12 (row
+# three); the tight solvers of the reference honoured 2.3e-13 · v ≥ 1.6e-13 (v = 0.701), and
+# daqp, daqp_direct and HiGHS were counted 0.701 away from it.
+NULL_ROW = ICBFProblem(
+    p=[[0.884012664553962], [2.268415154879654e-13], [0.35240452035955505]],
+    q=[9.202075571064896e-13, 1.5905100896243891e-13, 1.1093662457040898e-12],
+    v_lb=[-1.3572120358945023],
+    v_ub=[1.9675379095840972],
+    slack_weight=26940.490234337285,
+    slack_mode="penalty",
+)
+
+
+def test_the_reference_reads_a_hard_null_row_as_the_library_does() -> None:
+    ref = reference_solution(NULL_ROW)
+    assert ref.trusted
+    assert ref.v[0] == pytest.approx(1.1093662457040898e-12 / 0.35240452035955505, rel=1e-6)
+    counts = FuzzCounts()
+    for name in ("daqp_direct", "daqp", "highs", "quadprog"):
+        check_solution(name, NULL_ROW, solve(NULL_ROW, name), ref, counts)
+    assert counts.failures() == 0 and counts.total("within_tolerance") == 0, _report(counts)
+
+
+# Found by bench/fuzz_solvers.py: rows of norm ~1e-4 and 1e-5 with every q ~1e-12. DAQP's
+# absolute primal tolerance (1e-9) on the raw rows left v 1.7e-8 from the optimum; on rows
+# scaled to unit norm it bounds the distance to each half-space instead.
+SMALL_ROWS = ICBFProblem(
+    p=[
+        [0.00022123166731196945, -0.00017159761759782792, 0.00016122833256310137],
+        [-4.094313730549606e-05, 7.24930044235139e-05, -5.6740572898549546e-05],
+        [1.9079833643728685, 0.7253297914992545, -0.39482219505812427],
+        [1.651679713599964, -0.4493132294829438, 0.23378997756166653],
+    ],
+    q=[
+        8.15391617332943e-13,
+        5.145271767934801e-13,
+        -1.0705750384076488e-12,
+        1.1655881334605873e-12,
+    ],
+    v_lb=[-1.2089841790922111, -0.076909144862301, -np.inf],
+    v_ub=[2.7625679338191467, 0.48991538095281045, 2.645619250230029],
+    slack_weight=9583.648374273414,
+    slack_mode="penalty",
+)
+
+
+def test_daqp_direct_meets_the_exact_bar_on_rows_of_small_norm() -> None:
+    ref = reference_solution(SMALL_ROWS)
+    assert ref.trusted
+    sol = solve(SMALL_ROWS, "daqp_direct")
+    assert sol.optimal
+    err = float(np.abs(sol.v - ref.v).max()) / max(1.0, float(np.abs(ref.v).max()))
+    assert err <= 1e-10, err
+
+
+def test_row_scales_lengthen_short_rows_only_and_do_not_overflow() -> None:
+    from solvers.backends.daqp_direct_ import row_scales
+
+    p = np.array([[3.0, 4.0], [3e200, 4e200], [1e-7, 0.0], [0.0, 0.0], [3e-5, 4e-5], [0.3, 0.4]])
+    # rows of norm ≥ 1 and rows with ‖p‖² ≤ P_NORM_EPS (1e-12) keep scale 1
+    np.testing.assert_allclose(row_scales(p), [1.0, 1.0, 1.0, 1.0, 2e4, 2.0], rtol=1e-14)
+
+
+def test_daqp_direct_keeps_a_long_row_to_the_result_checks_tolerance() -> None:
+    # Scaled to unit norm, the row 1e8·v₂ ≥ 0.05 would be held by DAQP to 1e-9 in its own
+    # units, 0.1 in the problem's: the result check then refused a correct answer, and in
+    # penalty mode the soft row came back relaxed with slack 0.05 instead of 0.
+    hard = ICBFProblem([[1.0, 0.0], [0.0, 1e8]], [1.0, 0.05])
+    sol = solve(hard, "daqp_direct")
+    assert sol.status is solvers.Status.SOLVED
+    np.testing.assert_allclose(sol.v, [1.0, 5e-10], rtol=1e-9)
+    soft = hard.with_data(soft=[False, True], slack_mode="penalty")
+    sol = solve(soft, "daqp_direct")
+    assert sol.optimal and float(sol.slack.max()) <= 1e-12, (sol.status, sol.slack)
+
+
+# Found by bench/fuzz_solvers.py: infeasible by 3.9e-9 over the box, more than the LP's
+# INFEASIBILITY_MARGIN (1e-9) and less than FEASIBILITY_TOL (1e-6). SCS answered with a point
+# that holds the row to 5.1e-9: honest by the rule every status is held to (docs/reliability.md).
+NEARLY_FEASIBLE = ICBFProblem(
+    p=[[-2.079199303422089, 0.3964344239814018, 1.1344108670113953, -0.3900764783169448]],
+    q=[1.2335259250602131e-08],
+    v_lb=[
+        -4.150568238729133e-10,
+        -1.404539539012676e-09,
+        -1.4772280070134438e-09,
+        -8.109171447256219e-10,
+    ],
+    v_ub=[
+        1.1884908056418107e-08,
+        6.4012613667661655e-09,
+        4.13814285859471e-09,
+        4.881402302497682e-09,
+    ],
+    slack_weight=2312.16,
+    slack_mode="penalty",
+)
+
+
+def test_an_optimal_claim_on_a_problem_infeasible_within_tolerance_is_judged_by_its_point() -> None:
+    from dataclasses import replace
+
+    ref = reference_solution(NEARLY_FEASIBLE)
+    assert not ref.feasible
+    sol = solve(NEARLY_FEASIBLE, "daqp_direct")
+    assert not sol.optimal  # the exact back-end calls it infeasible
+    corner = np.where(NEARLY_FEASIBLE.p[0] > 0, NEARLY_FEASIBLE.upper, NEARLY_FEASIBLE.lower)
+    gap = float(NEARLY_FEASIBLE.q[0] - NEARLY_FEASIBLE.p[0] @ corner)
+    assert 1e-9 < gap < 1e-6  # the best point of the box misses the row by that much
+    counts = FuzzCounts()
+    close = replace(sol, v=corner, status=solvers.Status.SOLVED)
+    check_solution("test", NEARLY_FEASIBLE, close, ref, counts)
+    assert counts.counts["test"]["within_tolerance"] == 1 and counts.failures() == 0
+    far_prob = NEARLY_FEASIBLE.with_data(q=[1e-3])  # infeasible by far more than the tolerance
+    check_solution("test", far_prob, close, reference_solution(far_prob), counts)
+    assert counts.counts["test"]["wrong_infeasible"] == 1
+
+
+def test_null_rows_as_zero_reads_only_satisfiable_hard_null_rows() -> None:
+    from solvers.fallback import null_rows_as_zero
+
+    prob = ICBFProblem(
+        p=[[1.0, 0.0], [1e-7, 0.0], [1e-7, 0.0], [1e-7, 0.0]],
+        q=[0.5, 1e-13, 0.3, 0.2],
+        soft=[False, False, False, True],
+    )
+    read = null_rows_as_zero(prob)
+    # row 1 holds for every v (q within NULL_ROW_Q_TOL); row 2 is unsatisfiable and stays,
+    # so the problem stays infeasible; the soft row 3 keeps its priced slack
+    np.testing.assert_array_equal(read.p, [[1.0, 0.0], [0.0, 0.0], [1e-7, 0.0], [1e-7, 0.0]])
+    np.testing.assert_array_equal(read.q, [0.5, 0.0, 0.3, 0.2])
+    plain = ICBFProblem(p=[[1.0, 0.0], [0.0, 0.0]], q=[0.5, -1.0])
+    assert null_rows_as_zero(plain) is plain
+
+
+# Found by bench/fuzz_solvers.py: row three has ‖p‖² = 4.1e-13 ≤ P_NORM_EPS and q < 0, so it
+# holds for every v as the library reads it; quadprog's v ≈ −7.4e5 (row one) was counted as
+# violating it by 0.44.
+NULL_ROW_HOLDS = ICBFProblem(
+    p=[
+        [-1.5310023063544692e-06],
+        [1.5292525089760827e30],
+        [6.420737814552601e-07],
+        [-5.387086923431552e-13],
+    ],
+    q=[1.1295129524012115, 0.46322073728232244, -0.02485288407977152, -0.7140140022713883],
+    soft=[False, True, False, True],
+    v_lb=[-634617873858.8899],
+    v_ub=[236216894800.72778],
+    slack_weight=93.9742901287484,
+)
+
+
+def test_an_answer_is_judged_on_the_rows_as_the_library_reads_them() -> None:
+    ref = reference_solution(NULL_ROW_HOLDS)
+    counts = FuzzCounts()
+    with silenced_c_stdout(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sol = solve(NULL_ROW_HOLDS, "quadprog")
+        assert sol.optimal and sol.v[0] < -7e5, (sol.status, sol.v)
+        check_solution("quadprog", NULL_ROW_HOLDS, sol, ref, counts)
+        for name in ("daqp_direct", "highs", "clarabel"):  # whatever they claim is judged alike
+            check_solution(name, NULL_ROW_HOLDS, solve(NULL_ROW_HOLDS, name), ref, counts)
+    assert counts.counts["quadprog"]["optimal"] == 1 and counts.failures() == 0, _report(counts)

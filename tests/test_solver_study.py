@@ -405,3 +405,27 @@ def test_harvest_soft_min_row_is_icbf_soft_min():
     one = soft_min_row(p[:1], q[:1], h[:1])
     np.testing.assert_array_equal(one[0], p[0])
     assert one[1] == float(q[0])
+
+
+def test_the_study_calls_a_backend_as_solve_does():
+    # a native-limit back-end gets STUDY_TIME_LIMIT, and a hard null row reaches it as p = 0
+    from solvers.study.measure import STUDY_TIME_LIMIT, _solve
+
+    seen = []
+
+    class Recording:
+        name = "recording"
+        native_time_limit = True
+
+        def solve(self, problem, **options):
+            seen.append((problem.p.copy(), problem.q.copy(), dict(options)))
+            return ICBFSolution(
+                np.zeros(problem.m), np.zeros(problem.k), Status.SOLVED, (), self.name, 0.0
+            )
+
+    prob = ICBFProblem([[1.0, 0.0], [2e-7, 0.0]], [0.5, 1e-13])
+    _solve(Recording(), prob, {})
+    p, q, options = seen[0]
+    assert options == {"time_limit": STUDY_TIME_LIMIT}
+    np.testing.assert_array_equal(p, [[1.0, 0.0], [0.0, 0.0]])
+    np.testing.assert_array_equal(q, [0.5, 0.0])

@@ -280,6 +280,25 @@ def test_run_in_process_returns_raises_and_kills_on_time_out() -> None:
         solvers.reset_solver_state()
 
 
+def _print_from_c_level(text: str) -> int:
+    """Write to file descriptors 1 and 2 as a solver's C code would; returns bytes written."""
+    import os
+
+    return os.write(1, text.encode()) + os.write(2, text.encode())
+
+
+def test_what_a_worker_process_prints_does_not_reach_the_callers_output(capfd) -> None:
+    from solvers.isolation import run_in_process
+
+    try:
+        done, written = run_in_process("test-prints", _print_from_c_level, ("PIQP-like\n",), 30.0)
+        assert done and written == 20  # the writes happened, to /dev/null
+        out, err = capfd.readouterr()
+        assert "PIQP-like" not in out and "PIQP-like" not in err
+    finally:
+        solvers.reset_solver_state()
+
+
 def test_a_worker_process_dies_with_its_parent_in_the_middle_of_a_call(tmp_path) -> None:
     """A parent killed (SIGKILL) while its isolation worker runs a call that would not
     end by itself leaves no worker behind."""
@@ -316,3 +335,15 @@ worker.call(time.sleep, (600.0,), 600.0)
         assert not process_alive(worker), "the isolation worker outlived its parent"
     finally:
         parent.kill()
+
+
+def test_a_worker_that_cannot_start_says_why() -> None:
+    # its output goes to /dev/null, so the reason must come back through the pipe
+    from solvers.isolation import ProcessWorker
+
+    worker = ProcessWorker("no_such_backend_for_test")
+    try:
+        with pytest.raises(RuntimeError, match="failed to start: SolverNotFoundError"):
+            worker.solve(ICBFProblem([[1.0]], [1.0]), {}, 30.0)
+    finally:
+        worker.stop()

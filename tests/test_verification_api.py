@@ -41,10 +41,10 @@ def one_torch_thread():
     torch.set_num_threads(old)
 
 
-def _quiet(checks: CheckSettings, resolution) -> VerifySettings:
+def _quiet(checks: CheckSettings, resolution, eval_batch: int = 2048) -> VerifySettings:
     return VerifySettings(
         checks=checks,
-        sampling=SamplingSettings(resolution=resolution),
+        sampling=SamplingSettings(resolution=resolution, chunk_size=1000, eval_batch=eval_batch),
         lipschitz=LipschitzSettings(pairs=500),
         report=ReportSettings(qp_crosscheck=0, figures=False),
         progress=False,
@@ -94,6 +94,7 @@ BAD_SETTINGS = [
     (SamplingSettings, {"samples": 2.5}, "SamplingSettings.samples", "2.5", "int >= 1"),
     (SamplingSettings, {"method": "halton"}, "SamplingSettings.method", "'halton'", "'sobol'"),
     (SamplingSettings, {"chunk_size": 0}, "SamplingSettings.chunk_size", "0", "int >= 1"),
+    (SamplingSettings, {"eval_batch": 0}, "SamplingSettings.eval_batch", "0", "int >= 1"),
     (LipschitzSettings, {"pairs": 0}, "LipschitzSettings.pairs", "0", "int >= 1"),
     (LipschitzSettings, {"safety": 0.5}, "LipschitzSettings.safety", "0.5", ">= 1"),
     (LipschitzSettings, {"F_lipschitz": -1.0}, "LipschitzSettings.F_lipschitz", "-1.0", ">= 0"),
@@ -185,7 +186,9 @@ class DiscBarrier(torch.nn.Module):
         return self.radius**2 - (d * d).sum(-1) - self.a * (u * u).sum(-1)
 
 
-def test_user_torch_module_violation_fraction_matches_a_numpy_loop():
+@pytest.mark.parametrize("eval_batch", [2048, 7])
+def test_user_torch_module_violation_fraction_matches_a_numpy_loop(eval_batch):
+    # 3,969 points in chunks of 1,000, evaluated whole or in parts of 7 (and a shorter last one).
     # ẋ = u, u̇ = −k u + v. With d = x − c: ∂h/∂x = −2d, ∂h/∂u = −2a u, so
     # p = −2a u and q = −(∂h/∂x·F + ∂h/∂u·φ + γh) = 2 d·u − 2ak‖u‖² − γh.
     r, c, a, k, gamma, v_max = 1.3, (0.1, -0.2), 0.5, 1.0, 1.0, 0.5
@@ -197,7 +200,7 @@ def test_user_torch_module_violation_fraction_matches_a_numpy_loop():
         lambda x, u: -k * u,
         (lo[:2], hi[:2]),
         (lo[2:], hi[2:]),
-        settings=_quiet(CheckSettings(gamma=gamma, v_max=v_max), res),
+        settings=_quiet(CheckSettings(gamma=gamma, v_max=v_max), res, eval_batch),
     )
     # Independent count: cell centres, h, p, q in closed form, one point at a time.
     axes = [lo[j] + (np.arange(res[j]) + 0.5) * (hi[j] - lo[j]) / res[j] for j in range(4)]

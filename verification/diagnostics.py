@@ -43,15 +43,13 @@ def _compare_with_solver(
 ) -> dict[str, Any]:
     """Solve the filter QP at x (K, n), u (K, m) with ``solvers.solve`` and compare feasibility."""
     from solvers import ICBFProblem, Status, available_solvers, solve
-    from solvers.registry import DEFAULT_SOLVER
+    from solvers.registry import default_solver
 
-    names = available_solvers()
     if solver is None:
-        solver = (
-            DEFAULT_SOLVER
-            if DEFAULT_SOLVER in names
-            else next((s for s in names if s != "closed_form"), None)
-        )
+        # the default back-end (imported alone), else any installed QP back-end
+        solver = default_solver()
+        if solver == "closed_form":
+            solver = next((s for s in available_solvers() if s != "closed_form"), None)
     if solver is None or len(x) == 0:
         return {"checked": 0, "agreed": 0, "solver": solver, "disagreements": []}
     xt = torch.as_tensor(x, dtype=dtype)

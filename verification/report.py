@@ -239,8 +239,10 @@ class VerificationReport:
         figs: dict[str, str] = {}
 
         def encode(fig: Any) -> str:
+            # fixed margins (set at creation): a layout engine or bbox_inches="tight"
+            # measures every text extent and draws again, most of the figures' time
             buf = io.BytesIO()
-            fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+            fig.savefig(buf, format="png", dpi=90)
             plt.close(fig)
             return base64.b64encode(buf.getvalue()).decode()
 
@@ -254,6 +256,7 @@ class VerificationReport:
             if pl is None:
                 continue
             fig, ax = plt.subplots(figsize=(5.6, 4.6))
+            fig.subplots_adjust(left=0.13, right=0.95, bottom=0.11, top=0.93)
             a, b, hv = np.asarray(pl["a"]), np.asarray(pl["b"]), np.asarray(pl["h"])
             lim = float(np.nanmax(np.abs(hv))) or 1.0
             im = ax.pcolormesh(a, b, hv, cmap="RdBu", vmin=-lim, vmax=lim, shading="auto")
@@ -294,6 +297,7 @@ class VerificationReport:
         hg = np.asarray(fd.get("hist_bounded_margin", np.zeros(0)))
         hh = np.asarray(fd.get("hist_h", np.zeros(0)))
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.16, top=0.95, wspace=0.22)
         for ax, vals, label in (
             (axes[0], hg, "bounded-ICBF margin v_max||p|| - q on S"),
             (axes[1], hh, "h (all points)"),
@@ -311,6 +315,7 @@ class VerificationReport:
         if proj is not None:
             frac = np.asarray(proj["fraction"], dtype=float)
             fig, ax = plt.subplots(figsize=(5.6, 4.6))
+            fig.subplots_adjust(left=0.13, right=0.95, bottom=0.11, top=0.93)
             extent = (proj["x_lo"][0], proj["x_hi"][0], proj["x_lo"][1], proj["x_hi"][1])
             img = ax.imshow(
                 frac.T, origin="lower", extent=extent, vmin=0, vmax=1, cmap="viridis", aspect="auto"

@@ -230,7 +230,15 @@ class SamplingSettings:
     (ignored for a grid)."""
 
     chunk_size: int = 65536
-    """Points evaluated per torch batch (≥ 1); bounds the memory, not the result."""
+    """Points per chunk (≥ 1): the unit of work of a worker and of the progress bar;
+    bounds the memory, not the result."""
+
+    eval_batch: int = 2048
+    """Points per autograd pass inside a chunk (≥ 1). Small enough for the networks'
+    activations (2,048 × 128 float32 = 1 MiB a layer) to stay in cache: on the vehicle's
+    networks a 65,536-point chunk evaluates in about 0.73 of the time it takes in one
+    pass (docs/design.md §7.1, "Speed"). Changes the result only by the rounding of a
+    different batch size (float32: about 1e-7 relative)."""
 
     def __post_init__(self) -> None:
         own = "SamplingSettings"
@@ -255,6 +263,7 @@ class SamplingSettings:
         if self.method not in ("sobol", "uniform"):
             raise _error(own, "method", self.method, "'sobol' or 'uniform'")
         _int_at_least(own, "chunk_size", self.chunk_size, 1)
+        _int_at_least(own, "eval_batch", self.eval_batch, 1)
 
 
 # ------------------------------------------------------------------------- Lipschitz

@@ -21,7 +21,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checks import CHECK_NAMES, CheckAccumulator, CheckOutcome, evaluate_points, run_checks
+from .checks import (
+    CHECK_NAMES,
+    CheckAccumulator,
+    CheckOutcome,
+    PointBatch,
+    evaluate_points,
+    run_checks,
+)
 from .model_source import ModelSource, loaded_models, model_source
 from .samplers import GridSampler, ProductBox, Sampler, VerificationWarning
 from .settings import VerifySettings
@@ -155,7 +162,21 @@ def _evaluate(
     settings: VerifySettings,
 ) -> ChunkResult:
     checks = settings.checks
-    batch = evaluate_points(h, F, phi, x, u, checks.gamma, safe, need_phi=checks.has_input_bounds)
+    step = settings.sampling.eval_batch
+    parts = [
+        evaluate_points(
+            h,
+            F,
+            phi,
+            x[s : s + step],
+            u[s : s + step],
+            checks.gamma,
+            safe,
+            need_phi=checks.has_input_bounds,
+        )
+        for s in range(0, max(x.shape[0], 1), step)
+    ]
+    batch = parts[0] if len(parts) == 1 else _concatenated(parts)
     res = run_checks(batch, checks)
     return ChunkResult(
         start=start,
@@ -169,6 +190,25 @@ def _evaluate(
         p_norm=batch.p.detach().norm(dim=-1).numpy(),
         q=batch.q.detach().numpy(),
         safe=None if batch.safe is None else batch.safe.numpy(),
+    )
+
+
+def _concatenated(parts: list[PointBatch]) -> PointBatch:
+    """One ``PointBatch`` of the rows of ``parts``, in order."""
+
+    def cat(values: list[torch.Tensor | None]) -> torch.Tensor | None:
+        if values[0] is None:
+            return None
+        return torch.cat([v for v in values if v is not None])
+
+    return PointBatch(
+        x=torch.cat([b.x for b in parts]),
+        u=torch.cat([b.u for b in parts]),
+        h=torch.cat([b.h for b in parts]),
+        p=torch.cat([b.p for b in parts]),
+        q=torch.cat([b.q for b in parts]),
+        phi=cat([b.phi for b in parts]),
+        safe=cat([b.safe for b in parts]),
     )
 
 

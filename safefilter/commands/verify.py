@@ -77,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="padding of U's bounding box (default: the run's input_pad, else 0.2)",
     )
     p.add_argument("--chunk-size", type=int, default=65536)
+    p.add_argument(
+        "--eval-batch",
+        type=int,
+        default=2048,
+        help="points per autograd pass inside a chunk (SamplingSettings.eval_batch)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--threads",
@@ -254,7 +260,10 @@ def main(argv: list[str] | None = None) -> int:
                 dt=run.dt,
             ),
             sampling=SamplingSettings(
-                resolution=args.resolution, samples=args.samples, chunk_size=args.chunk_size
+                resolution=args.resolution,
+                samples=args.samples,
+                chunk_size=args.chunk_size,
+                eval_batch=args.eval_batch,
             ),
             lipschitz=LipschitzSettings(pairs=args.lipschitz_pairs),
             seed=args.seed,

@@ -19,6 +19,7 @@ import daqp
 import numpy as np
 
 from .._finalize import finalize
+from ..closed_form import P_NORM_EPS
 from ..problem import ICBFProblem
 from ..registry import register
 from ..solution import ICBFSolution
@@ -52,10 +53,36 @@ class _Buffers:
         if problem.slack_weight != self.rho:
             self.H[np.arange(m, n), np.arange(m, n)] = 2.0 * problem.slack_weight
             self.rho = problem.slack_weight
-        self.A[:, :m] = problem.p
+        c = row_scales(problem.p)
+        self.A[:, :m] = problem.p * c[:, None]
+        self.A[problem.soft_index, m + np.arange(problem.n_soft)] = c[problem.soft_index]
         self.bupper[:m] = np.minimum(problem.upper, INFINITY)
         self.blower[:m] = np.maximum(problem.lower, -INFINITY)
-        self.blower[n:] = problem.q
+        self.blower[n:] = problem.q * c
+
+
+def row_scales(p: np.ndarray) -> np.ndarray:
+    """``c_i = 1/‖p_i‖`` (k,) for rows with ``P_NORM_EPS < ‖p_i‖² < 1``, 1 for the others.
+
+    Row ``i`` of DAQP's data is ``c_i (p_i, e_i) w ≥ c_i q_i``: the same set and the same
+    objective, but DAQP's absolute ``primal_tol`` (1e-9) then bounds the *distance* to
+    the half-space of a short row instead of ``‖p_i‖`` times it (a row with ‖p_i‖ = 1e-4
+    held to 1e-9 would leave v up to 1e-5 off the optimum). Rows are only ever
+    lengthened: shortening one with ‖p_i‖ = 1e8 would let DAQP leave it violated by
+    1e-9 · 1e8 in its own units, far past the result check's ``FEASIBILITY_TOL``. The
+    norms are formed as ``a_i ‖p_i / a_i‖`` with ``a_i = max_j |p_ij|`` so that rows of
+    1e±200 do not overflow.
+    """
+    pp = np.einsum("ij,ij->i", p, p)
+    if np.all(pp >= 1.0):
+        return np.ones(p.shape[0])
+    if np.all((pp > P_NORM_EPS) & (pp < 1e300)):
+        return 1.0 / np.sqrt(np.minimum(pp, 1.0))
+    a = np.abs(p).max(axis=1)
+    safe = np.where(a > 0.0, a, 1.0)
+    norm = a * np.sqrt(np.einsum("ij,ij->i", p / safe[:, None], p / safe[:, None]))
+    short = (norm > np.sqrt(P_NORM_EPS)) & (norm < 1.0)
+    return np.where(short, 1.0 / np.where(short, norm, 1.0), 1.0)
 
 
 class DAQPDirectBackend:

@@ -21,7 +21,10 @@ things are counted, all of which should be zero:
     beats the exact optimum, as where a row with ‖p‖² ≤ ``P_NORM_EPS`` counts
     as ``p = 0``);
 ``wrong_infeasible``
-    an optimal status where the reference finds the problem infeasible;
+    an optimal status where the reference finds the problem infeasible, for a
+    point that misses a hard row or bound by more than ``FEASIBILITY_TOL`` (a
+    point within it, on a problem infeasible by less, is what the status
+    promises and counts as ``within_tolerance``);
 ``raised``
     an exception other than a documented ``ProblemError`` (bad data, or
     ``closed_form`` asked for more than one row);
@@ -51,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import ProblemError
+from ..fallback import null_rows_as_zero
 from ..problem import ICBFProblem
 from ..registry import available_solvers, solve
 from ..tolerances import FEASIBILITY_TOL
@@ -269,13 +273,23 @@ def check_solution(name: str, problem: ICBFProblem, sol: Any, ref: Any, counts: 
     if not sol.optimal:
         return
     counts.add(name, "optimal")
-    if not ref.feasible:
-        counts.add(name, "wrong_infeasible", problem, f"{sol.status}: {sol.message}")
-        return
-    hard = ~problem.soft
-    row_gap = (problem.q - problem.p @ v)[hard] / (1.0 + np.abs(problem.q[hard]))
+    # the rows as the library reads them: a hard row with ‖p_i‖² ≤ P_NORM_EPS and q_i within
+    # tolerance holds for every v (as for the reference)
+    read = null_rows_as_zero(problem)
+    hard = ~read.soft
+    row_gap = (read.q - read.p @ v)[hard] / (1.0 + np.abs(read.q[hard]))
     box = np.maximum(problem.lower - v, v - problem.upper)
     bad = max(float(np.max(row_gap, initial=0.0)), float(np.max(box, initial=0.0)))
+    if not ref.feasible:
+        if bad <= FEASIBILITY_TOL and np.all(s >= 0):
+            # infeasible by less than the point tolerance: the claimed point holds every row
+            # to FEASIBILITY_TOL, which is what an optimal status promises (docs/reliability.md)
+            counts.add(
+                name, "within_tolerance", problem, f"infeasible problem, point off by {bad:.3g}"
+            )
+        else:
+            counts.add(name, "wrong_infeasible", problem, f"{sol.status}: {sol.message}")
+        return
     if bad > FEASIBILITY_TOL or np.any(s < 0):
         counts.add(name, "dishonest", problem, f"infeasible by {bad:.3g}")
         return

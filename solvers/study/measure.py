@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import ProblemError
+from ..fallback import null_rows_as_zero
 from ..problem import ICBFProblem
-from ..registry import needs_relaxation
+from ..registry import DEFAULT_TIME_LIMIT, needs_relaxation
 from ..solution import ICBFSolution, Status
 from .configs import SolverConfig
 from .instances import InstanceSet
@@ -33,6 +34,7 @@ __all__ = [
     "MAX_SLOW_CALLS",
     "OUTCOMES",
     "SLOW_CALL_S",
+    "STUDY_TIME_LIMIT",
     "run_config",
     "silenced_c_stdout",
 ]
@@ -81,18 +83,32 @@ def silenced_c_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
+STUDY_TIME_LIMIT = DEFAULT_TIME_LIMIT
+"""Seconds given to a back-end with a native time limit (``native_time_limit``) per call,
+as ``solvers.solve`` gives them by default."""
+
+
 def _solve(backend: Any, problem: ICBFProblem, options: dict[str, Any]) -> Any:
     """``solvers.solve`` for a back-end object (the exact slack mode's two phases).
 
-    No time limit and no re-check of the back-end's answer: the study records
-    what the back-end itself does, raising and garbage included.
+    As in ``solve``: each phase's problem is read with ``null_rows_as_zero``, and a
+    back-end with a native time limit gets ``STUDY_TIME_LIMIT`` as its
+    ``time_limit`` option. Unlike ``solve``: each phase of the exact slack mode gets
+    the whole limit (``solve`` shares one budget between them), and there is no
+    thread or worker process (so a
+    time is the solver's own; the study's slow-call breaker bounds a back-end
+    without a native limit) and no re-check of the answer beyond the back-end's own
+    result check: the study records what the back-end itself does, raising and
+    garbage included.
     """
+    if getattr(backend, "native_time_limit", False) and "time_limit" not in options:
+        options = {**options, "time_limit": STUDY_TIME_LIMIT}
     if problem.n_soft == 0 or problem.slack_mode == "penalty":
-        return backend.solve(problem, **options)
-    first = backend.solve(problem.hardened, **options)
+        return backend.solve(null_rows_as_zero(problem), **options)
+    first = backend.solve(null_rows_as_zero(problem.hardened), **options)
     if not isinstance(first, ICBFSolution) or not needs_relaxation(first, problem):
         return first
-    return backend.solve(problem, **options)
+    return backend.solve(null_rows_as_zero(problem), **options)
 
 
 def _check(sol: Any, problem: ICBFProblem) -> str:

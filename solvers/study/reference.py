@@ -31,7 +31,7 @@ from scipy.optimize import nnls
 
 from ..closed_form import P_NORM_EPS, closed_form_slack
 from ..exceptions import ProblemError
-from ..fallback import NULL_ROW_Q_TOL, hard_feasible
+from ..fallback import NULL_ROW_Q_TOL, hard_feasible, null_rows_as_zero
 from ..isolation import run_in_process, run_in_thread
 from ..problem import ICBFProblem, QPMatrices
 
@@ -284,6 +284,7 @@ def reference_solution(problem: ICBFProblem, candidates: Sequence[str] = _CANDID
     nan_v, nan_s = np.full(problem.m, np.nan), np.full(problem.k, np.nan)
     if eff.bounds_empty or not hard_feasible(eff):
         return Reference(False, nan_v, nan_s, math.nan, "infeasible", 0.0, True)
+    eff = null_rows_as_zero(eff)
     mats = eff.matrices()
     if eff.closed_form_applies:
         w = _closed_form_w(eff)

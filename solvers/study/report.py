@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..atomic_io import atomic_write_bytes, save_figure
-from .measure import ACCURACY_TOL, OUTCOMES
+from .measure import ACCURACY_TOL, OUTCOMES, STUDY_TIME_LIMIT
 from .runner import StudyResult
 
 _OPTIMAL = [OUTCOMES.index(s) for s in ("solved", "bound-active", "relaxed")]
@@ -346,7 +346,9 @@ def write_report(
         "",
         f"Repeats: {result.repeats} passes per configuration, median time per instance; "
         f"study wall time {result.wall_time:.0f} s. Time is the whole `solve` call "
-        "(matrix build, back-end, result check), in µs.",
+        "(matrix build, back-end, result check), in µs. As in `solvers.solve`, hard rows "
+        "with ‖p‖² ≤ P_NORM_EPS are read as p = 0 and a back-end with a native time limit "
+        f"gets {STUDY_TIME_LIMIT:g} s per call; no thread or worker process is used.",
         "",
         f"Success: optimal status and relative primal error ≤ {ACCURACY_TOL:g} against the "
         "reference (closed form where it applies, else the tight quadprog/daqp/clarabel "
