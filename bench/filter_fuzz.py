@@ -248,7 +248,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-torch", action="store_true", help="skip the torch barrier case")
     parser.add_argument("--out", type=Path, default=Path("out/fuzz/filter.json"))
     args = parser.parse_args(argv)
-    report = run(args.steps, args.seed, torch_case=not args.no_torch)
+    from solvers.study.measure import silenced_c_stdout
+
+    with silenced_c_stdout():  # OSQP prints its setup errors on bad data straight to fd 1
+        report = run(args.steps, args.seed, torch_case=not args.no_torch)
     report["command"] = (
         f"python bench/filter_fuzz.py --steps {args.steps} --seed {args.seed}"
         + (" --no-torch" if args.no_torch else "")

@@ -236,7 +236,7 @@ class SamplingSettings:
     eval_batch: int = 2048
     """Points per autograd pass inside a chunk (≥ 1). Small enough for the networks'
     activations (2,048 × 128 float32 = 1 MiB a layer) to stay in cache: on the vehicle's
-    networks a 65,536-point chunk evaluates in about 0.73 of the time it takes in one
+    networks a 65,536-point chunk evaluates in about 0.76 of the time it takes in one
     pass (docs/design.md §7.1, "Speed"). Changes the result only by the rounding of a
     different batch size (float32: about 1e-7 relative)."""
 
