@@ -49,7 +49,7 @@ def null_rows_as_zero(problem: ICBFProblem) -> ICBFProblem:
     itself when nothing changes.
     """
     p, q = problem.p, problem.q
-    pp = np.einsum("ij,ij->i", p, p)
+    pp = problem.row_norms_sq
     if pp.min(initial=np.inf) > P_NORM_EPS:
         return problem  # the hot path: no null row (one reduction, about 1 µs)
     null = (pp <= P_NORM_EPS) & ~problem.soft

@@ -191,6 +191,12 @@ class ICBFProblem:
         """True when rate and input bounds together leave no v (then the problem is infeasible)."""
         return bool(np.any(self.lower > self.upper))
 
+    @cached_property
+    def row_norms_sq(self) -> np.ndarray:
+        """``‖p_i‖²`` (k,), computed once: the null-row reading and back-ends' row
+        scaling both read it on every solve."""
+        return np.einsum("ij,ij->i", self.p, self.p)
+
     @property
     def closed_form_applies(self) -> bool:
         """One row and no finite bound: the closed form is exact."""

@@ -53,7 +53,7 @@ class _Buffers:
         if problem.slack_weight != self.rho:
             self.H[np.arange(m, n), np.arange(m, n)] = 2.0 * problem.slack_weight
             self.rho = problem.slack_weight
-        c = row_scales(problem.p)
+        c = row_scales(problem.p, problem.row_norms_sq)
         self.A[:, :m] = problem.p * c[:, None]
         self.A[problem.soft_index, m + np.arange(problem.n_soft)] = c[problem.soft_index]
         self.bupper[:m] = np.minimum(problem.upper, INFINITY)
@@ -61,7 +61,7 @@ class _Buffers:
         self.blower[n:] = problem.q * c
 
 
-def row_scales(p: np.ndarray) -> np.ndarray:
+def row_scales(p: np.ndarray, pp: np.ndarray | None = None) -> np.ndarray:
     """``c_i = 1/‖p_i‖`` (k,) for rows with ``P_NORM_EPS < ‖p_i‖² < 1``, 1 for the others.
 
     Row ``i`` of DAQP's data is ``c_i (p_i, e_i) w ≥ c_i q_i``: the same set and the same
@@ -73,7 +73,7 @@ def row_scales(p: np.ndarray) -> np.ndarray:
     norms are formed as ``a_i ‖p_i / a_i‖`` with ``a_i = max_j |p_ij|`` so that rows of
     1e±200 do not overflow.
     """
-    pp = np.einsum("ij,ij->i", p, p)
+    pp = np.einsum("ij,ij->i", p, p) if pp is None else pp  # ‖p_i‖², if not given
     if np.all(pp >= 1.0):
         return np.ones(p.shape[0])
     if np.all((pp > P_NORM_EPS) & (pp < 1e300)):
