@@ -60,14 +60,16 @@ def jvp(fn: Any, x: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.
         xr = x if x.requires_grad else x.detach().requires_grad_(True)
         y = fn(xr)
         g = torch.zeros_like(y, requires_grad=True)
+        # scalar outputs (Σ y·g, Σ w·v) rather than grad_outputs: the same products, and a
+        # tensor grad_outputs makes autograd import sympy on its first call (0.5 s)
         (w,) = torch.autograd.grad(
-            y, xr, g, create_graph=True, allow_unused=True, materialize_grads=True
+            (y * g).sum(), xr, create_graph=True, allow_unused=True, materialize_grads=True
         )
         if not w.requires_grad:  # y does not depend on x: the product is 0
             tangent = torch.zeros_like(y)
         else:
             (tangent,) = torch.autograd.grad(
-                w, g, v, create_graph=outer, allow_unused=True, materialize_grads=True
+                (w * v).sum(), g, create_graph=outer, allow_unused=True, materialize_grads=True
             )
     if not outer:
         return y.detach(), tangent.detach()

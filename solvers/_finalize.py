@@ -19,7 +19,7 @@ from .closed_form import P_NORM_EPS
 from .fallback import NULL_ROW_Q_TOL, fallback_v, hard_feasible
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
-from .tolerances import ACTIVE_TOL, FEASIBILITY_TOL, OPTIMALITY_TOL, SLACK_TOL
+from .tolerances import ACTIVE_TOL, FEASIBILITY_TOL, OPTIMALITY_TOL, REFINE_TOL, SLACK_TOL
 
 __all__ = ["ACTIVE_TOL", "FEASIBILITY_TOL", "OPTIMALITY_TOL", "SLACK_TOL", "finalize"]
 
@@ -39,6 +39,7 @@ def finalize(
     solve_time: float,
     iterations: int | None = None,
     message: str = "",
+    refine: bool = True,
 ) -> ICBFSolution:
     """Check a raw decision vector ``w`` (or None on failure) and build the solution.
 
@@ -53,6 +54,15 @@ def finalize(
     (no point, or a feasible point that is not optimal), the reason in the
     message.
 
+    An accepted point that is loose — a hard row or bound violated by more than
+    ``REFINE_TOL`` (scaled), or a KKT residual above it — is refined by the
+    active-set polish (``solvers.polish``): the exact optimum of the active set
+    the point suggests replaces it when that optimum passes the same rule, and
+    the point is kept as it is otherwise. A tight point (a direct back-end on a
+    well-scaled problem) costs no polish. Without the refinement a point within
+    ``FEASIBILITY_TOL`` of a row of norm 1e150 beside rows of norm 1 can be 1e-6
+    from the optimum (docs/reliability.md "Fuzzing").
+
     Parameters
     ----------
     problem : ICBFProblem
@@ -65,6 +75,8 @@ def finalize(
     iterations : int or None
     message : str
         The back-end's own account of a failure ('' when it claims success).
+    refine : bool
+        Polish a loose accepted point (above); False checks the point as it is.
     """
     m = problem.m
     if w is not None:
@@ -88,6 +100,8 @@ def finalize(
             message = message or f"returned point violates a bound by {out:.3g} (scaled)"
             return _fallback(problem, Status.FALLBACK, solver, solve_time, iterations, message)
         v = np.minimum(np.maximum(v, lo), hi)
+    else:
+        out = 0.0
     residual = (p @ v - problem.q).tolist()
     q_list = problem.q.tolist()
     pp_list = np.einsum("ij,ij->i", p, p).tolist()
@@ -96,6 +110,7 @@ def finalize(
     active = []
     relaxed = False
     worst = 0.0
+    loose = out  # the largest scaled violation of a hard row or bound
     for i, r in enumerate(residual):
         qi = q_list[i]
         tol = 1.0 + abs(qi)
@@ -114,9 +129,11 @@ def finalize(
                 slack[i] = -r
                 relaxed = relaxed or -r > SLACK_TOL
                 r = 0.0
-        elif r < -FEASIBILITY_TOL * tol:
-            worst = max(worst, -r / tol)
-            continue
+        elif r < 0.0:
+            loose = max(loose, -r / tol)
+            if r < -FEASIBILITY_TOL * tol:
+                worst = max(worst, -r / tol)
+                continue
         if abs(r) <= ACTIVE_TOL * tol:
             active.append(i)
     if worst > 0.0:
@@ -129,6 +146,12 @@ def finalize(
         why = f"returned point is not optimal: KKT residual {kkt:.3g} > {OPTIMALITY_TOL:g}"
         message = f"{message}; {why}" if message else why
         return _fallback(problem, Status.SOLVER_FAILED, solver, solve_time, iterations, message)
+    if refine and max(loose, kkt) > REFINE_TOL:
+        exact = _polished(problem, w)
+        if exact is not None:
+            sol = finalize(problem, exact, solver, solve_time, iterations, message, refine=False)
+            if sol.optimal:
+                return sol
     bound_active = _bound_active(problem, v)
     if relaxed:
         status = Status.RELAXED
@@ -149,6 +172,22 @@ def finalize(
     )
     _CERTIFIED.add(sol)
     return sol
+
+
+def _polished(problem: ICBFProblem, w: np.ndarray) -> np.ndarray | None:
+    """``solvers.polish.polish(problem, w)``'s point, or None where it finds none.
+
+    Silent and never raising: ``finalize`` runs on every filter step, and a row of norm
+    2e-6 with q = −1e308 overflows the polish's normalised right-hand side (a warning,
+    or an exception under ``np.errstate(all="raise")``); that is "no polished point"."""
+    from .polish import polish  # polish builds its answers with finalize
+
+    try:
+        with np.errstate(all="ignore"):
+            exact, _ = polish(problem, w)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return None
+    return exact
 
 
 def _bound_active(problem: ICBFProblem, v: np.ndarray) -> np.ndarray:

@@ -178,14 +178,14 @@ def polished_answer(
     and the answer is the fallback v with status ``solver-failed`` and the
     reason in the message.
     """
-    raw = finalize(problem, w, name, elapsed, message=message)
+    raw = finalize(problem, w, name, elapsed, message=message, refine=False)
     if not raw.optimal or w is None:
         return raw
     exact, why = polish(problem, np.asarray(w, dtype=float))
     if exact is None:
         note = f"{name} claimed an optimum the active-set polish could not confirm: {why}"
         return finalize(problem, None, name, elapsed, message=note)
-    sol = finalize(problem, exact, name, elapsed, message=message)
+    sol = finalize(problem, exact, name, elapsed, message=message, refine=False)
     if not sol.optimal:
         note = f"{name}'s polished point failed the honesty rule ({sol.message})"
         return finalize(problem, None, name, elapsed, message=note)

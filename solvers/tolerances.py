@@ -13,6 +13,7 @@ __all__ = [
     "INFEASIBILITY_MARGIN",
     "KKT_ACTIVE_TOL",
     "OPTIMALITY_TOL",
+    "REFINE_TOL",
     "SLACK_TOL",
 ]
 
@@ -29,6 +30,11 @@ OPTIMALITY_TOL = 1e-6
 """KKT residual (``solvers.certify.stationarity_residual``: the Newton step the
 stationarity residual asks of v, and the distance outside a hard row, both relative to
 ``1 + ‖v‖∞``) above which a feasible point is not called optimal."""
+
+REFINE_TOL = 1e-10
+"""Scaled violation of a hard row or bound, or KKT residual, above which an accepted point
+is refined by the active-set polish (``solvers._finalize.finalize``): the honesty rule
+accepts it, but it may be as far as ``FEASIBILITY_TOL`` from the optimum."""
 
 KKT_ACTIVE_TOL = 1e-7
 """Distance (relative to ``1 + ‖v‖∞``; bounds: to ``1 + |bound|``) within which a row or

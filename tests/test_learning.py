@@ -159,6 +159,26 @@ def test_phi_jvp_matches_tracking_law_and_jacobian():
         np.testing.assert_allclose(law(x[i], u[i]), naive, rtol=1e-9, atol=1e-12)
 
 
+def test_jvp_matches_torch_func_and_is_differentiable():
+    from safefilter.torch_models import jvp
+
+    torch.manual_seed(4)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2)
+    ).double()
+    x = torch.randn(5, 3, dtype=torch.float64, requires_grad=True)
+    v = torch.randn(5, 3, dtype=torch.float64)
+    y, t = jvp(net, x, v)
+    y_ref, t_ref = torch.func.jvp(net, (x,), (v,))
+    torch.testing.assert_close(y, y_ref, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(t, t_ref, rtol=1e-12, atol=1e-14)
+    (g,) = torch.autograd.grad((t**2).sum(), x)  # the product is part of the graph
+    (g_ref,) = torch.autograd.grad((t_ref**2).sum(), x)
+    torch.testing.assert_close(g, g_ref, rtol=1e-10, atol=1e-12)
+    y0, t0 = jvp(lambda z: torch.ones(z.shape[0], 2, dtype=z.dtype), x.detach(), v)
+    assert not t0.requires_grad and torch.equal(t0, torch.zeros(5, 2, dtype=torch.float64))
+
+
 def test_data_generation_deterministic_resumable_and_correct(tmp_path):
     vehicle = Vehicle()
     a = generate_data(tmp_path / "a", vehicle, TINY, seed=3, workers=1, progress=False)

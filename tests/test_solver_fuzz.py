@@ -507,3 +507,173 @@ def test_an_answer_is_judged_on_the_rows_as_the_library_reads_them() -> None:
         for name in ("daqp_direct", "highs", "clarabel"):  # whatever they claim is judged alike
             check_solution(name, NULL_ROW_HOLDS, solve(NULL_ROW_HOLDS, name), ref, counts)
     assert counts.counts["quadprog"]["optimal"] == 1 and counts.failures() == 0, _report(counts)
+
+
+# Found by bench/fuzz_solvers.py: answers the honesty rule accepts (feasible to
+# FEASIBILITY_TOL, KKT residual at most OPTIMALITY_TOL) that were 1.1e-6 to 9.7e-7 from the
+# optimum: beside a row of norm 1e150, in a box 1e-8 wide, and OSQP's / HiGHS's own
+# tolerances. ``finalize`` now refines a loose accepted point by the active-set polish.
+LOOSE_ANSWERS = {
+    "daqp_direct-long-row": (
+        "daqp_direct",
+        ICBFProblem(
+            p=[
+                [
+                    -3.132903709718449e149,
+                    1.9670028802268313e149,
+                    1.370371254960766e150,
+                    -1.1220562347266567e149,
+                ],
+                [-0.9795242950711834, -1.840948283754586, -0.9812305787353833, 3.0798060727427794],
+                [
+                    0.42660800256698717,
+                    -0.39751461792157483,
+                    0.3718794885897332,
+                    0.16968108717394478,
+                ],
+            ],
+            q=[-3.7096201018470626e-06, 2.691857538996873e-07, 2.833426081828101e-06],
+            slack_weight=364086.92282940855,
+        ),
+    ),
+    "daqp_direct-tiny-box": (
+        "daqp_direct",
+        ICBFProblem(
+            p=[
+                [
+                    -1.319150010218649,
+                    -0.009280316168762808,
+                    0.08317821966325768,
+                    0.7427383463950833,
+                ]
+            ],
+            q=[3.336881829895343e-08],
+            v_lb=[
+                -4.756888790576629e-09,
+                -2.3439786689311086e-08,
+                -np.inf,
+                -5.0198360166750347e-08,
+            ],
+            v_ub=[
+                3.920362464229799e-08,
+                8.771632598929959e-09,
+                5.391681863645505e-09,
+                3.569877776839936e-08,
+            ],
+            slack_weight=431286.9409617865,
+        ),
+    ),
+    "osqp-soft-rows": (
+        "osqp",
+        ICBFProblem(
+            p=[
+                [-1.7473765685307146e-08, 1.0933211843229861e-07, 7.668676657330147e-08],
+                [-158.62723223099226, -485.29432639651026, -451.77628771242564],
+                [127566.00692733542, -272012.8026729694, -288922.6699009355],
+                [0.6138015309688462, -1.8351769990399207, 0.3292756801880244],
+            ],
+            q=[2.1792939991100284, 0.8849051950245742, 0.4423326751065187, 1.0045175464806753],
+            soft=[True, False, True, False],
+            slack_weight=450.76710406788675,
+            slack_mode="penalty",
+        ),
+    ),
+    "highs-wide-box": (
+        "highs",
+        ICBFProblem(
+            p=[
+                [-0.5313711233558113, 1.5170685451460768, 1.28088580637019],
+                [1.2469673616360166, 0.3660567277687512, 0.4853937081560411],
+                [-1.4280039544560497e-12, 4.634308688036884e-13, 0.0],
+            ],
+            q=[0.38060658701206035, 0.013700632569641588, -0.10087675961560849],
+            v_lb=[-21390112071.00159, -np.inf, -198619387083.48547],
+            v_ub=[165200237478.57465, 9303831891.351915, np.inf],
+            slack_weight=5565.607465501427,
+            slack_mode="penalty",
+        ),
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LOOSE_ANSWERS))
+def test_a_loose_accepted_answer_is_refined_to_the_agreement_bar(case) -> None:
+    from solvers.study.fuzz import agreement_tol
+
+    name, problem = LOOSE_ANSWERS[case]
+    if name not in solvers.available_solvers():
+        pytest.skip(f"{name} is not installed")
+    ref = reference_solution(problem)
+    assert ref.trusted
+    with silenced_c_stdout(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sol = solve(problem, name)
+    assert sol.optimal, sol.message
+    err = float(np.abs(sol.v - ref.v).max()) / max(1.0, float(np.abs(ref.v).max()))
+    assert err <= agreement_tol(name), err
+
+
+def test_finalize_polishes_only_a_loose_point_and_keeps_it_where_the_polish_fails(
+    monkeypatch,
+) -> None:
+    import solvers.polish
+    from solvers._finalize import finalize
+
+    problem = ICBFProblem([[1.0, 0.0], [0.0, 2.0]], [1.0, 1.0])  # optimum (1, 0.5)
+    calls: list[np.ndarray] = []
+    real = solvers.polish.polish
+
+    def counting(prob: ICBFProblem, w: np.ndarray) -> tuple[np.ndarray | None, str]:
+        calls.append(np.array(w))
+        return real(prob, w)
+
+    monkeypatch.setattr(solvers.polish, "polish", counting)
+    tight = finalize(problem, np.array([1.0, 0.5]), "test", 0.0)
+    assert tight.optimal and not calls  # an exact point costs no polish
+    loose = finalize(problem, np.array([1.0 - 1e-8, 0.5]), "test", 0.0)
+    assert loose.optimal and len(calls) == 1
+    np.testing.assert_array_equal(loose.v, [1.0, 0.5])  # refined to the optimum
+    raw = finalize(problem, np.array([1.0 - 1e-8, 0.5]), "test", 0.0, refine=False)
+    np.testing.assert_array_equal(raw.v, [1.0 - 1e-8, 0.5])
+    monkeypatch.setattr(solvers.polish, "polish", lambda prob, w: (None, "no active set"))
+    kept = finalize(problem, np.array([1.0 - 1e-8, 0.5]), "test", 0.0)
+    assert kept.optimal  # the polish finding nothing does not overturn the honesty rule
+    np.testing.assert_array_equal(kept.v, [1.0 - 1e-8, 0.5])
+
+
+def test_finalize_refines_a_point_loose_in_a_bound_or_in_its_kkt_residual_alone() -> None:
+    from solvers._finalize import finalize
+
+    # box side violated by 1e-8 (scaled 5e-9), rows exactly held: looseness from the bound
+    boxed = ICBFProblem([[1.0, 0.0]], [1.0], v_lb=[-1.0, 0.5], v_ub=[2.0, 1.0])  # optimum (1, .5)
+    sol = finalize(boxed, np.array([1.0, 0.5 - 1e-8]), "test", 0.0)
+    assert sol.optimal
+    np.testing.assert_array_equal(sol.v, [1.0, 0.5])
+    # feasible, every row held, but 1e-8 short of stationary: looseness from the KKT residual
+    interior = ICBFProblem([[1.0, 0.0]], [-1.0])  # optimum v = 0, the row inactive
+    sol = finalize(interior, np.array([1e-8, 0.0]), "test", 0.0)
+    assert sol.optimal
+    np.testing.assert_array_equal(sol.v, [0.0, 0.0])
+
+
+def test_a_polished_point_that_fails_the_rule_leaves_the_raw_point(monkeypatch) -> None:
+    import solvers.polish
+    from solvers._finalize import finalize
+
+    problem = ICBFProblem([[1.0, 0.0], [0.0, 2.0]], [1.0, 1.0])
+    # the "polished" point violates the first row by 0.5: it must not replace the raw one
+    monkeypatch.setattr(solvers.polish, "polish", lambda prob, w: (np.array([0.5, 0.5]), ""))
+    sol = finalize(problem, np.array([1.0 - 1e-8, 0.5]), "test", 0.0)
+    assert sol.optimal
+    np.testing.assert_array_equal(sol.v, [1.0 - 1e-8, 0.5])
+
+
+def test_the_refinement_is_silent_and_cannot_raise_on_overflowing_rows() -> None:
+    from solvers._finalize import finalize
+
+    # a short hard row with a huge, inactive right-hand side: q/‖p‖ overflows in the polish
+    problem = ICBFProblem([[2e-6, 0.0], [0.0, 1.0]], [-1e308, 1.0])
+    with warnings.catch_warnings(), np.errstate(all="raise"):
+        warnings.simplefilter("error")
+        sol = finalize(problem, np.array([0.0, 1.0 - 1e-8]), "test", 0.0)
+    assert sol.optimal and abs(sol.v[1] - 1.0) <= 2e-8  # the raw point or the polished one
