@@ -104,7 +104,7 @@ def finalize(
         out = 0.0
     residual = (p @ v - problem.q).tolist()
     q_list = problem.q.tolist()
-    pp_list = np.einsum("ij,ij->i", p, p).tolist()
+    pp_list = problem.row_norms_sq.tolist()
     soft = problem.soft_index.tolist() if problem.n_soft else ()
     slack = [0.0] * len(residual)
     active = []

@@ -151,7 +151,7 @@ def _quick_residual(problem: ICBFProblem, v: np.ndarray) -> float | None:
 def _residual(problem: ICBFProblem, v: np.ndarray) -> float:
     """``stationarity_residual`` for any problem, on numpy arrays."""
     p, q = problem.p, problem.q
-    pn = np.sqrt(np.einsum("ij,ij->i", p, p))
+    pn = np.sqrt(problem.row_norms_sq)
     live = pn * pn > P_NORM_EPS
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         dist = np.where(live, (p @ v - q) / np.where(live, pn, 1.0), 0.0)
