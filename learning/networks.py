@@ -24,6 +24,7 @@ from torch.overrides import (
     has_torch_function_variadic,
 )
 
+from safefilter.torch_models import jvp
 from solvers.exceptions import ProblemError
 
 __all__ = [
@@ -59,6 +60,35 @@ class MLP(nn.Module):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         return self.net(z)
+
+    def tangent(self, z: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``MLP(z)`` (N, out) and its directional derivative ``J(z)·t`` (N, out).
+
+        One forward pass carrying the tangent: a Linear layer maps t ↦ W t, an
+        activation σ maps t ↦ σ'(a) ⊙ t at its argument a, with the derivatives
+        autograd uses (ReLU: 1 where a > 0, else 0; tanh: 1 − tanh²(a); Softplus:
+        sigmoid(βa), 1 above its threshold). About two forward passes, against about
+        four for the double-backward product, and differentiable like any torch code.
+        """
+        # the activations' own backward kernels (what autograd runs): one fused pass
+        # each, where spelling σ' out (compare, cast, multiply) takes about 4×
+        aten = torch.ops.aten
+        for layer in self.net:
+            if isinstance(layer, nn.Linear):
+                z = layer(z)
+                t = nn.functional.linear(t, layer.weight)
+            elif isinstance(layer, nn.ReLU):
+                t = aten.threshold_backward(t, z, 0)
+                z = torch.relu(z)
+            elif isinstance(layer, nn.Tanh):
+                z = torch.tanh(z)
+                t = aten.tanh_backward(t, z)
+            elif isinstance(layer, nn.Softplus):
+                t = aten.softplus_backward(t, z, layer.beta, layer.threshold)
+                z = layer(z)
+            else:  # a layer this pass does not know: not built by this class
+                raise ProblemError(f"MLP.tangent: no tangent rule for {type(layer).__name__}")
+        return z, t
 
 
 class _Features(nn.Module):
@@ -97,6 +127,16 @@ class _Features(nn.Module):
 
     def forward(self, x: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
         return (self.raw(x, u) - self.mean) / self.std
+
+    def tangent(self, x: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features of x (N, n) (no input part) and their derivative along v (N, n):
+        plain coordinates carry v, an angle a carries (−sin a, cos a)·v_a, all over std."""
+        parts = [v.index_select(-1, self.plain)]
+        if self.angle_indices:
+            a = x.index_select(-1, self.angles)
+            va = v.index_select(-1, self.angles)
+            parts += [-torch.sin(a) * va, torch.cos(a) * va]
+        return self(x), torch.cat(parts, dim=-1) / self.std
 
     def fit(self, x: torch.Tensor, u: torch.Tensor | None = None) -> None:
         z = self.raw(x, u)
@@ -273,7 +313,26 @@ class PolicyNet(nn.Module):
         return self.out_mean + self.out_std * self.mlp(self.features(x))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = self.raw(x)
+        return self.saturate(self.raw(x))
+
+    def jvp(self, x: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``π_θ(x)`` (N, m) and ``(∂π_θ/∂x)(x)·v`` (N, m) for x, v (N, n).
+
+        The features and the MLP carry the tangent forward (``MLP.tangent``); the
+        saturation, a function of the m outputs only, is differentiated by
+        ``safefilter.torch_models.jvp`` on that small graph.
+        """
+        _check_batch("x", x, self.state_dim)
+        _check_batch("v", v, self.state_dim)
+        f, tf = self.features.tangent(x, v)
+        y, ty = self.mlp.tangent(f, tf)
+        z, tz = self.out_mean + self.out_std * y, self.out_std * ty
+        if self.saturation is None:
+            return z, tz
+        return jvp(self.saturate, z, tz)
+
+    def saturate(self, z: torch.Tensor) -> torch.Tensor:
+        """The optional saturation of the regression output z (N, m)."""
         if self.saturation is None:
             return z
         if self.saturation_priority:

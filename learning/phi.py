@@ -19,14 +19,17 @@ from torch import nn
 from safefilter.torch_models import jvp
 from solvers.exceptions import ProblemError
 
+from .networks import PolicyNet
+
 __all__ = ["LearnedPhi", "policy_derivative"]
 
 
 def policy_derivative(
     policy: Any, x: torch.Tensor, xdot: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``π(x)`` (N, m) and ``(∂π/∂x)(x)·ẋ`` (N, m) by a Jacobian-vector product
-    (``safefilter.torch_models.jvp``).
+    """``π(x)`` (N, m) and ``(∂π/∂x)(x)·ẋ`` (N, m) by a Jacobian-vector product:
+    the tangent carried forward for a ``PolicyNet`` (``PolicyNet.jvp``), the
+    double-backward product of ``safefilter.torch_models.jvp`` for any other policy.
 
     ``policy`` maps (N, n) to (N, m) row by row (rows do not interact), so the
     JVP of the batch with the tangent ẋ (N, n) is the per-row ``J_i ẋ_i``.
@@ -35,6 +38,8 @@ def policy_derivative(
         # a bounded tensor of the verifier (verification.bounds.Jet) brings its own
         # Jacobian-vector product: torch.func cannot trace it
         return x.jvp(policy, xdot)  # type: ignore[attr-defined]
+    if isinstance(policy, PolicyNet):
+        return policy.jvp(x, xdot)
     return jvp(policy, x, xdot)
 
 

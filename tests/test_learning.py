@@ -179,6 +179,44 @@ def test_jvp_matches_torch_func_and_is_differentiable():
     assert not t0.requires_grad and torch.equal(t0, torch.zeros(5, 2, dtype=torch.float64))
 
 
+@pytest.mark.parametrize(
+    "activation, saturation",
+    [
+        ("relu", {}),
+        ("tanh", {"saturation": 1.5}),
+        ("softplus", {"saturation": 1.5, "saturation_knee": 0.5}),
+        ("relu", {"saturation": 1.5, "saturation_priority": (1,)}),
+    ],
+)
+def test_policy_tangent_pass_matches_the_exact_jacobian(activation, saturation):
+    """PolicyNet.jvp (the tangent carried forward) against the full Jacobian from
+    torch.func.jacrev times v, with an angle feature and standardization, and its
+    gradient against the double-backward product's (it is part of the graph)."""
+    from safefilter.torch_models import jvp
+
+    torch.manual_seed(7)
+    pol = PolicyNet(3, 2, hidden=(16, 16), activation=activation, angle_indices=(2,), **saturation)
+    pol = pol.double()
+    with torch.no_grad():
+        pol.features.mean.copy_(torch.tensor([0.3, -0.2, 0.1, 0.4]))
+        pol.features.std.copy_(torch.tensor([2.0, 0.5, 1.5, 0.8]))
+        pol.out_mean.copy_(torch.tensor([0.2, -0.1]))
+        pol.out_std.copy_(torch.tensor([1.7, 0.6]))
+        for layer in pol.mlp.net:  # large weights: many ReLUs change sign over the batch
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.mul_(3.0)
+    x = torch.randn(64, 3, dtype=torch.float64) * 2.0
+    v = torch.randn(64, 3, dtype=torch.float64)
+    y, t = pol.jvp(x, v)
+    jac = torch.vmap(torch.func.jacrev(lambda r: pol(r[None])[0]))(x)  # (N, m, n)
+    torch.testing.assert_close(y, pol(x), rtol=0, atol=0)
+    torch.testing.assert_close(t, torch.einsum("nij,nj->ni", jac, v), rtol=1e-10, atol=1e-12)
+    xr = x.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad((pol.jvp(xr, v)[1] ** 2).sum(), xr)
+    (g_ref,) = torch.autograd.grad((jvp(pol, xr, v)[1] ** 2).sum(), xr)
+    torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-11)
+
+
 def test_data_generation_deterministic_resumable_and_correct(tmp_path):
     vehicle = Vehicle()
     a = generate_data(tmp_path / "a", vehicle, TINY, seed=3, workers=1, progress=False)

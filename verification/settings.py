@@ -233,11 +233,11 @@ class SamplingSettings:
     """Points per chunk (≥ 1): the unit of work of a worker and of the progress bar;
     bounds the memory, not the result."""
 
-    eval_batch: int = 2048
+    eval_batch: int = 8192
     """Points per autograd pass inside a chunk (≥ 1). Small enough for the networks'
-    activations (2,048 × 128 float32 = 1 MiB a layer) to stay in cache: on the vehicle's
-    networks a 65,536-point chunk evaluates in about 0.76 of the time it takes in one
-    pass (docs/design.md §7.1, "Speed"). Changes the result only by the rounding of a
+    activations (8,192 × 128 float32 = 4 MiB a layer) to stay in cache: on the vehicle's
+    networks a 10⁶-point sweep checks in about 0.62 of the time it takes in passes of
+    65,536 points (docs/design.md §7.1, "Speed"). Changes the result only by the rounding of a
     different batch size (float32: about 1e-7 relative)."""
 
     def __post_init__(self) -> None:

@@ -80,8 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--eval-batch",
         type=int,
-        default=2048,
-        help="points per autograd pass inside a chunk (SamplingSettings.eval_batch)",
+        default=None,
+        help="points per autograd pass inside a chunk (default: SamplingSettings.eval_batch)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -263,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
                 resolution=args.resolution,
                 samples=args.samples,
                 chunk_size=args.chunk_size,
-                eval_batch=args.eval_batch,
+                **({} if args.eval_batch is None else {"eval_batch": args.eval_batch}),
             ),
             lipschitz=LipschitzSettings(pairs=args.lipschitz_pairs),
             seed=args.seed,
