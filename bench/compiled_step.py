@@ -3,7 +3,7 @@ the CasADi step (learning.export.compile_filter) in float64 and float32: how far
 moves the next input, and how long a step takes.
 
     python bench/compiled_step.py runs/vehicle-paper [--points 2000] [--seed 0]
-        [--batch 100000] [--march x86-64-v3]
+        [--batch 100000] [--march x86-64-v3] [--casadi-helpers]
 
 States: the system's own initial-state sampler plus N(0, 0.05²) noise; inputs uniform in
 the input set's bounding box, scaled by 0.6. For each point the closed-form learned filter
@@ -13,8 +13,12 @@ and the mean time per step of each (one process, interleaved, after a warm-up pa
 ``--batch N`` also times ``safefilter.batch.step_batch`` on the generated step over N
 such states (every row from a reset filter; all cores) and checks 1,000 of its rows
 against single numpy steps. ``--march ARCH`` builds the generated code for ARCH
-(e.g. ``x86-64-v3``: AVX2 and FMA, no AVX-512) instead of ``-march=native``. The CPU
-model and its vector extensions head the output.
+(e.g. ``x86-64-v3``: AVX2 and FMA, no AVX-512) instead of ``-march=native``.
+``--casadi-helpers`` adds the two steps built with CasADi's own runtime helpers (libm's
+fmax/fmin, helpers exported and so called through the PLT; the matrix product rewritten
+as in both), interleaved with the others, and times each compiled step's C call alone
+over the states (warm caches). The CPU model and its vector extensions head
+the output.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from learning.export import c_compiler, compile_filter
+from learning.export.step import NO_HINT
 from safefilter.batch import step_batch
 from safefilter.experiments.methods import build
 
@@ -58,6 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=int, default=0, help="states of the batched timing (0: none)")
     ap.add_argument("--march", default="native", help="-march of the generated code's build")
+    ap.add_argument(
+        "--casadi-helpers",
+        action="store_true",
+        help="also time the step built with CasADi's own fmax/fmin and exported helpers",
+    )
     args = ap.parse_args(argv)
     if args.march != "native":
         import learning.export.compiled as compiled
@@ -83,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         "generated float64": generated.step,
         "generated float32": generated32.step,
     }
+    if args.casadi_helpers:
+        for precision in ("float64", "float32"):
+            steps[f"generated {precision}, CasADi's helpers"] = _with_casadi_helpers(
+                ref, precision
+            ).step
     rng = np.random.default_rng(args.seed)
     x0 = system.sample_initial_states(args.points, rng)
     xs = x0 + 0.05 * rng.standard_normal(x0.shape)
@@ -123,10 +138,45 @@ def main(argv: list[str] | None = None) -> int:
         status = "-" if name == "numpy" else str(statuses[name])
         mean = times[name] / args.points * 1e6
         print(f"| {name} | {dev} | {flip} | {status} | {mean:.1f} |")
+    if args.casadi_helpers:
+        _c_call_alone(steps, xs, us)
     if args.batch:
         for compiled in (generated, generated32):
             _batch(system, ref, compiled, args.batch, rng)
     return 0
+
+
+def _c_call_alone(steps: dict, xs: np.ndarray, us: np.ndarray) -> None:
+    """Each compiled step's C call alone over the states (warm caches): µs per call, the
+    least of five rounds."""
+    compiled = {name: step.__self__ for name, step in steps.items() if name != "numpy"}
+    best = dict.fromkeys(compiled, np.inf)
+    for _ in range(5):  # rounds, the steps taking turns
+        for name, c in compiled.items():
+            c._arg_hints[:] = NO_HINT  # every call from a reset filter
+            t0 = time.perf_counter()
+            for x, u in zip(xs, us):
+                c._x[:], c._u[:] = x, u
+                c._step.run()
+            best[name] = min(best[name], (time.perf_counter() - t0) / len(xs) * 1e6)
+    print("| compiled step | C call alone, reset filter, least of 5 rounds (us) |")
+    print("|---|---:|")
+    for name, value in best.items():
+        print(f"| {name} | {value:.1f} |")
+
+
+def _with_casadi_helpers(ref: object, precision: str) -> object:
+    """The generated step built with CasADi's own fmax, fmin and exported helpers (only
+    the matrix product rewritten), for comparison with ``learning.export.codegen``'s."""
+    import learning.export.compiled as compiled
+    from learning.export.codegen import MTIMES_SIGNATURE, replace_helper
+
+    rewrite = compiled.contiguous_products
+    compiled.contiguous_products = lambda source: replace_helper(source, MTIMES_SIGNATURE)
+    try:
+        return compile_filter(ref, precision=precision)  # type: ignore[arg-type]
+    finally:
+        compiled.contiguous_products = rewrite
 
 
 def _batch(system: object, ref: object, generated: object, count: int, rng: object) -> None:

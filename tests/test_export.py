@@ -312,6 +312,57 @@ def test_compiled_non_finite_arguments_fall_back_like_numpy(tmp_path: Path) -> N
         assert out[6][0] == 4.0
 
 
+@needs_cc
+def test_compiled_state_out_of_domain_falls_back_like_numpy(tmp_path: Path) -> None:
+    """Finite entries each below DOMAIN_LIMIT (1e100) whose norm is above it: the numpy
+    filter's test is the norm, and the compiled step must answer as it does."""
+    ref = _filter()
+    fast = compile_filter(ref, tmp_path)
+    for x, u in (
+        (np.array([8e99, 8e99, 0.1]), np.array([0.1, -0.1])),
+        (np.array([0.3, -0.2, 0.1]), np.array([8e99, -8e99])),
+    ):
+        a, ra = ref.step(x, u)
+        b, rb = fast.step(x, u)
+        np.testing.assert_array_equal(b, a)
+        assert (rb.status, rb.flags) == (ra.status, ra.flags)
+
+
+@needs_cc
+def test_generated_fmax_fmin_keep_ieee_semantics(tmp_path: Path) -> None:
+    """The generated file's fmax and fmin, rewritten as comparisons (so they inline),
+    against C99's fmax/fmin (numpy's np.fmax/np.fmin) on NaN, ±inf and ±0 pairs."""
+    import ctypes
+
+    import casadi as ca
+
+    from learning.export.codegen import contiguous_products
+
+    a, b = ca.MX.sym("a", 8), ca.MX.sym("b", 8)
+    fn = ca.Function("minmax", [a, b], [ca.fmax(a, b), ca.fmin(a, b)])
+    gen = ca.CodeGenerator("minmax.c", {"casadi_real": "double"})
+    gen.add(fn)
+    gen.generate(str(tmp_path) + "/")
+    source = contiguous_products((tmp_path / "minmax.c").read_text())
+    assert "return fmax(" not in source and "static casadi_real casadi_fmax(" in source
+    (tmp_path / "minmax.c").write_text(source)
+    lib = tmp_path / "minmax.so"
+    cc = [c_compiler(), "-O3", "-fPIC", "-shared"]
+    subprocess.run([*cc, str(tmp_path / "minmax.c"), "-o", str(lib), "-lm"], check=True)
+    so = ctypes.CDLL(str(lib))
+    nan, inf = np.nan, np.inf
+    xs = np.array([nan, 1.0, nan, -inf, inf, 2.0, -3.0, 0.5])
+    ys = np.array([1.0, nan, nan, 5.0, -1.0, 2.0, -inf, -0.5])
+    out_max, out_min = np.zeros(8), np.zeros(8)
+    ptr = ctypes.POINTER(ctypes.c_double)
+    args = (ptr * 2)(xs.ctypes.data_as(ptr), ys.ctypes.data_as(ptr))
+    res = (ptr * 2)(out_max.ctypes.data_as(ptr), out_min.ctypes.data_as(ptr))
+    iw, w = (ctypes.c_longlong * 8)(), (ctypes.c_double * 64)()
+    assert so.minmax(args, res, iw, w, 0) == 0
+    np.testing.assert_array_equal(out_max, np.fmax(xs, ys))
+    np.testing.assert_array_equal(out_min, np.fmin(xs, ys))
+
+
 def test_export_refuses_what_it_does_not_cover() -> None:
     ref = _filter()
     with pytest.raises(ProblemError, match="closed_form"):

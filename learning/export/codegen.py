@@ -6,16 +6,26 @@ functions ``icbf_step`` (the whole filter step, ``learning.export.step``),
 weights embedded as constant arrays, nothing needed beyond the C standard library and
 libm. ``real="float"`` makes every quantity a float32 (``casadi_real``).
 
-[choice] One helper of the generated file is replaced: CasADi's ``casadi_mtimes_dense``
-(3.6) accumulates ``W a`` row by row with the inner loop striding through the
-column-major W, which compilers do not vectorize; the replacement runs the same sums in
-the same order (each output element adds k = 0, 1, … in turn, so the results are the
-same) in blocks of 32 rows held in registers, the inner loop over contiguous memory.
+[choice] The generated file's runtime helpers are rewritten, as text, for speed:
+
+- CasADi's ``casadi_mtimes_dense`` (3.6) accumulates ``W a`` row by row with the inner
+  loop striding through the column-major W, which compilers do not vectorize; the
+  replacement runs the same sums in the same order (each output element adds
+  k = 0, 1, … in turn, so the results are the same) in blocks of 32 rows held in
+  registers, the inner loop over contiguous memory;
+- ``casadi_fmax`` and ``casadi_fmin`` call libm's fmax/fmin (ReLU is ``fmax(0, z)``);
+  they become the comparisons ``(x > y || y != y) ? x : y`` (and ``<``), which return
+  what C99's functions return for NaN, ±inf and every ordered pair, and vectorize;
+- every helper is made ``static``: in a shared library an exported helper may be
+  interposed, so the compiler calls it through the PLT instead of inlining it.
+
+The speed of the generated step, measured: docs/deployment.md.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -27,7 +37,14 @@ from solvers.exceptions import ProblemError
 
 from .step import StepFunction
 
-__all__ = ["C_NAME", "REALS", "contiguous_products", "generate_c"]
+__all__ = [
+    "C_NAME",
+    "MTIMES_SIGNATURE",
+    "REALS",
+    "contiguous_products",
+    "generate_c",
+    "replace_helper",
+]
 
 C_NAME = "icbf_filter"
 """Stem of the generated C source and header."""
@@ -75,13 +92,45 @@ _MTIMES_DENSE = """void casadi_mtimes_dense(const casadi_real* x, casadi_int nro
 """
 
 
-def contiguous_products(source: str) -> str:
-    """``source`` with ``casadi_mtimes_dense`` replaced (see the module doc)."""
-    start = source.find("void casadi_mtimes_dense(")
+_FMAX = """casadi_real casadi_fmax(casadi_real x, casadi_real y) {
+  return (x > y || y != y) ? x : y;
+}
+"""
+
+_FMIN = """casadi_real casadi_fmin(casadi_real x, casadi_real y) {
+  return (x < y || y != y) ? x : y;
+}
+"""
+
+_HELPER = re.compile(r"^(casadi_real|casadi_int|void) (casadi_[a-z_]+\()", re.MULTILINE)
+
+
+MTIMES_SIGNATURE = "void casadi_mtimes_dense("
+"""The start of the matrix-product helper's definition in a generated file."""
+
+_REWRITES = {
+    MTIMES_SIGNATURE: _MTIMES_DENSE,
+    "casadi_real casadi_fmax(": _FMAX,
+    "casadi_real casadi_fmin(": _FMIN,
+}
+
+
+def replace_helper(source: str, signature: str) -> str:
+    """``source`` with the helper whose definition starts with ``signature`` rewritten
+    (one of the module doc's); unchanged when the file has no such helper."""
+    start = source.find(signature)
     if start < 0:
         return source
     end = source.index("\n}\n", start) + 3
-    return source[:start] + _MTIMES_DENSE + source[end:]
+    return source[:start] + _REWRITES[signature] + source[end:]
+
+
+def contiguous_products(source: str) -> str:
+    """``source`` with its runtime helpers made fast (see the module doc): the matrix
+    product replaced, fmax and fmin written as comparisons, every helper ``static``."""
+    for signature in _REWRITES:
+        source = replace_helper(source, signature)
+    return _HELPER.sub(r"static \1 \2", source)
 
 
 def generate_c(

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import shutil
 import subprocess
@@ -214,7 +215,11 @@ class CompiledFilter:
         m = self.m
         self._hints = np.full(2, NO_HINT)
         self._shift = np.zeros(self.symbolic.shift_size, dtype=dtype)
-        self._out = [np.zeros(k, dtype=dtype) for k in (m, m, 1, m, 1, m, 1, 1, 2)]
+        # the outputs are views of one buffer, read back in one conversion
+        sizes = (m, m, 1, m, 1, m, 1, 1, 2)
+        self._packed = np.zeros(sum(sizes), dtype=dtype)
+        self._slices = [slice(k - size, k) for size, k in zip(sizes, np.cumsum(sizes).tolist())]
+        self._out = [self._packed[part] for part in self._slices]
         self._x, self._u = np.zeros(self.n, dtype=dtype), np.zeros(m, dtype=dtype)
         self._arg_hints = np.zeros(2, dtype=dtype)
         self._step.bind(
@@ -268,16 +273,19 @@ class CompiledFilter:
             raise ProblemError(
                 f"x must have shape ({self.n},) and u ({self.m},), got {x.shape}, {u.shape}"
             )
-        if not (np.abs(x).max() <= _DOMAIN and np.abs(u).max() <= _DOMAIN):
-            return self.reference.step(x, u)  # NaN, inf or out of domain: numpy's fallback
+        # NaN, inf or out of domain (‖·‖₂ > DOMAIN_LIMIT, the numpy filter's own test):
+        # numpy's fallback
+        if not (math.hypot(*x.tolist()) <= _DOMAIN and math.hypot(*u.tolist()) <= _DOMAIN):
+            return self.reference.step(x, u)
         warm = self.reference.warm_start
         self._x[:], self._u[:] = x, u
         self._arg_hints[:] = self._hints if warm else NO_HINT
         if self.symbolic.shift_size:
             self._shift_now()  # refreshes the bound shift buffer
         self._step.run()
+        packed = self._packed.astype(np.float64)
         u_next, v, h, p, q, phi, status, guarded, hints_next = (
-            a.astype(np.float64) for a in self._out
+            packed[part] for part in self._slices
         )
         if warm:
             self._hints[:] = hints_next
