@@ -14,12 +14,19 @@ import weakref
 
 import numpy as np
 
-from .certify import stationarity_residual
+from .certify import feasibility_violation, stationarity_residual
 from .closed_form import P_NORM_EPS
 from .fallback import NULL_ROW_Q_TOL, fallback_v, hard_feasible
 from .problem import ICBFProblem
 from .solution import ICBFSolution, Status
-from .tolerances import ACTIVE_TOL, FEASIBILITY_TOL, OPTIMALITY_TOL, REFINE_TOL, SLACK_TOL
+from .tolerances import (
+    ACTIVE_TOL,
+    FEASIBILITY_TOL,
+    OPTIMALITY_TOL,
+    REFINE_TOL,
+    RESIDUAL_ROUNDING,
+    SLACK_TOL,
+)
 
 __all__ = ["ACTIVE_TOL", "FEASIBILITY_TOL", "OPTIMALITY_TOL", "SLACK_TOL", "finalize"]
 
@@ -45,7 +52,8 @@ def finalize(
 
     The honesty rule (``solvers.certify``): a point is accepted when it lies
     in the box to ``FEASIBILITY_TOL · (1 + |bound|)`` (it is then clipped into
-    it), every hard row holds to ``FEASIBILITY_TOL · (1 + |q_i|)``, and its KKT
+    it), every hard row holds to ``FEASIBILITY_TOL · (1 + |q_i|)`` beyond its residual's
+    rounding error (``RESIDUAL_ROUNDING · Σ_j |p_ij v_j|``), and its KKT
     stationarity residual is at most ``OPTIMALITY_TOL``; its slack is the
     minimal one-signed slack ``max(q_i − p_iᵀv, 0)`` on soft rows (exact for the
     optimal v). Otherwise the fallback v (``solvers.fallback``) is returned
@@ -58,7 +66,10 @@ def finalize(
     ``REFINE_TOL`` (scaled), or a KKT residual above it — is refined by the
     active-set polish (``solvers.polish``): the exact optimum of the active set
     the point suggests replaces it when that optimum passes the same rule, and
-    the point is kept as it is otherwise. A tight point (a direct back-end on a
+    the point is kept as it is otherwise, unless it violates a hard row or bound by
+    more than ``REFINE_TOL`` and the problem is infeasible by ``solvers.hard_feasible``
+    (the test every back-end's "infeasible" comes from): then the status is
+    ``infeasible``. A tight point (a direct back-end on a
     well-scaled problem) costs no polish. Without the refinement a point within
     ``FEASIBILITY_TOL`` of a row of norm 1e150 beside rows of norm 1 can be 1e-6
     from the optimum (docs/reliability.md "Fuzzing").
@@ -130,6 +141,8 @@ def finalize(
                 relaxed = relaxed or -r > SLACK_TOL
                 r = 0.0
         elif r < 0.0:
+            if r < -REFINE_TOL * tol:  # beyond the residual's own rounding error only
+                r = min(0.0, r + RESIDUAL_ROUNDING * _magnitude(p[i], v))
             loose = max(loose, -r / tol)
             if r < -FEASIBILITY_TOL * tol:
                 worst = max(worst, -r / tol)
@@ -148,10 +161,20 @@ def finalize(
         return _fallback(problem, Status.SOLVER_FAILED, solver, solve_time, iterations, message)
     if refine and max(loose, kkt) > REFINE_TOL:
         exact = _polished(problem, w)
+        polished = None
         if exact is not None:
-            sol = finalize(problem, exact, solver, solve_time, iterations, message, refine=False)
-            if sol.optimal:
-                return sol
+            polished = finalize(problem, exact, solver, solve_time, iterations, message, False)
+            if not polished.optimal:
+                polished = None
+        if polished is not None:
+            loose = feasibility_violation(problem, polished.v)
+        if loose > REFINE_TOL and not _feasible_quietly(problem):
+            # by the library's one test no v satisfies the hard rows and bounds: a point
+            # within FEASIBILITY_TOL of rows infeasible by less is not claimed as a solution
+            note = "returned a point within tolerance of hard rows and bounds that admit no v"
+            return _fallback(problem, Status.INFEASIBLE, solver, solve_time, iterations, note)
+        if polished is not None:
+            return polished
     bound_active = _bound_active(problem, v)
     if relaxed:
         status = Status.RELAXED
@@ -172,6 +195,18 @@ def finalize(
     )
     _CERTIFIED.add(sol)
     return sol
+
+
+def _feasible_quietly(problem: ICBFProblem) -> bool:
+    """``hard_feasible(problem)`` with floating-point warnings off: the refinement must
+    neither warn nor raise, whatever ``np.errstate`` the caller set."""
+    with np.errstate(all="ignore"):
+        return bool(hard_feasible(problem))
+
+
+def _magnitude(row: np.ndarray, v: np.ndarray) -> float:
+    """``Σ_j |p_ij v_j|``: the size of the terms of a row's residual."""
+    return math.fsum(abs(a * x) for a, x in zip(row.tolist(), v.tolist()))
 
 
 def _polished(problem: ICBFProblem, w: np.ndarray) -> np.ndarray | None:

@@ -7,7 +7,8 @@ For the filter QP (docs/design.md §2, ``solvers.problem``)::
 a point ``v`` with its minimal slack ``s_i = max(q_i − p_iᵀv, 0)`` (soft rows)
 is certified when
 
-1. **feasible**: every hard row holds to ``FEASIBILITY_TOL · (1 + |q_i|)`` and
+1. **feasible**: every hard row holds to ``FEASIBILITY_TOL · (1 + |q_i|)`` beyond
+   the rounding error of its residual (``RESIDUAL_ROUNDING · Σ_j |p_ij v_j|``) and
    every bound to ``FEASIBILITY_TOL · (1 + |bound|)``;
 2. **optimal** (Karush–Kuhn–Tucker; Nocedal & Wright, *Numerical
    Optimization*, 2nd ed., Thm. 12.1): there are multipliers ``λ ≥ 0`` on the
@@ -39,7 +40,7 @@ import numpy as np
 
 from .closed_form import P_NORM_EPS
 from .problem import ICBFProblem
-from .tolerances import FEASIBILITY_TOL, KKT_ACTIVE_TOL, OPTIMALITY_TOL
+from .tolerances import FEASIBILITY_TOL, KKT_ACTIVE_TOL, OPTIMALITY_TOL, RESIDUAL_ROUNDING
 
 __all__ = ["certify", "feasibility_violation", "nnls", "stationarity_residual"]
 
@@ -47,14 +48,19 @@ __all__ = ["certify", "feasibility_violation", "nnls", "stationarity_residual"]
 def feasibility_violation(problem: ICBFProblem, v: np.ndarray) -> float:
     """Largest scaled violation of a hard row or a bound by ``v`` (m,); 0 when feasible.
 
-    Rows are scaled by ``1 + |q_i|``, bounds by ``1 + |bound|`` (dimensionless).
+    Rows are scaled by ``1 + |q_i|`` after their residual's rounding error
+    (``RESIDUAL_ROUNDING · Σ_j |p_ij v_j|``) is taken off a violation, bounds by
+    ``1 + |bound|`` (dimensionless).
     """
     v = np.asarray(v, dtype=float)
     worst = 0.0
     hard = ~problem.soft
     if np.any(hard):
-        q = problem.q[hard]
-        gap = (q - problem.p[hard] @ v) / (1.0 + np.abs(q))
+        q, p = problem.q[hard], problem.p[hard]
+        rounding = RESIDUAL_ROUNDING * (np.abs(p) @ np.abs(v))
+        short = q - p @ v  # > 0 where the row is violated
+        short = np.where(short > 0.0, np.maximum(short - rounding, 0.0), short)
+        gap = short / (1.0 + np.abs(q))
         worst = max(worst, float(np.max(gap, initial=0.0)))
     if problem.has_bounds:
         lo, hi = problem.lower, problem.upper

@@ -35,12 +35,16 @@ out.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from ._finalize import finalize
+from ._finalize import _feasible_quietly, finalize
+from .certify import feasibility_violation
 from .closed_form import P_NORM_EPS
-from .problem import ICBFProblem
+from .problem import ICBFProblem, QPMatrices
 from .solution import ICBFSolution
+from .tolerances import REFINE_TOL
 
 __all__ = [
     "POLISH_ACTIVE_TOL",
@@ -65,24 +69,113 @@ POLISH_DUAL_TOL = 1e-10
 """Multiplier (relative to ``1 + max(‖Pw + c‖∞, max λ)``) below which λ counts as negative."""
 
 
-def _constraints(problem: ICBFProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Every constraint of ``problem.matrices()`` as unit-norm rows ``a_jᵀw ≤ b_j``."""
-    mats = problem.matrices()
+def _original_rows(problem: ICBFProblem, mats: QPMatrices) -> tuple[np.ndarray, np.ndarray]:
+    """Every constraint of ``problem.matrices()`` as rows ``a_jᵀw ≤ b_j`` as the problem
+    states them: the rows of G (``(-p_i, -e_soft) w ≤ -q_i``; a hard row with ``‖p_i‖² ≤
+    P_NORM_EPS`` counts as p = 0 and is left out), then the finite box sides; ``mats`` is
+    ``problem.matrices()``."""
     n = mats.P.shape[0]
-    rows = [mats.G]
-    rhs = [mats.h]
-    # rows of G: (-p_i, -e_soft) w ≤ -q_i; a hard row with ‖p_i‖² ≤ P_NORM_EPS counts as p = 0
     keep = np.ones(mats.G.shape[0], dtype=bool)
     hard = ~problem.soft
     keep[hard] = np.einsum("ij,ij->i", problem.p[hard], problem.p[hard]) > P_NORM_EPS
-    rows[0], rhs[0] = mats.G[keep], mats.h[keep]
     eye = np.eye(n)
     lo, hi = np.isfinite(mats.lb), np.isfinite(mats.ub)
-    rows += [-eye[lo], eye[hi]]
-    rhs += [-mats.lb[lo], mats.ub[hi]]
-    a, b = np.vstack(rows), np.concatenate(rhs)
+    a = np.vstack([mats.G[keep], -eye[lo], eye[hi]])
+    b = np.concatenate([mats.h[keep], -mats.lb[lo], mats.ub[hi]])
+    return a, b
+
+
+def _constraints(
+    problem: ICBFProblem, mats: QPMatrices
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``_original_rows`` as unit-norm rows, the rows' norms, and the original rows."""
+    a, b = _original_rows(problem, mats)
     norms = np.linalg.norm(a, axis=1)
-    return a / norms[:, None], b / norms
+    return a / norms[:, None], b / norms, norms, a, b
+
+
+REFINE_ROUNDS = 4
+"""Rounds of iterative refinement of the settled active set's solution."""
+
+REFINE_CONDITION = 1e4
+"""Condition number of the scaled active rows above which their solution is refined (below
+it the float64 solve is within about cond·ε ≈ 1e-12 of the exact one)."""
+
+_SPLIT = 134217729.0  # 2^27 + 1: Veltkamp's splitting constant for float64
+_SPLIT_LIMIT = 1e290  # |x| beyond which splitting x would overflow
+
+
+def _two_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``a·b = p + e`` exactly, elementwise (Dekker's product on Veltkamp's split)."""
+    p = a * b
+    ta, tb = _SPLIT * a, _SPLIT * b
+    ah, bh = ta - (ta - a), tb - (tb - b)
+    al, bl = a - ah, b - bh
+    return p, ((ah * bh - p) + ah * bl + al * bh) + al * bl
+
+
+def _exact_rows(base: np.ndarray, a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``base_i + Σ_j a_ij x_j`` for each row i, correctly rounded (exact products, then
+    ``math.fsum``)."""
+    p, e = _two_product(a, np.broadcast_to(x, a.shape))
+    return np.array(
+        [math.fsum([float(base[i]), *p[i].tolist(), *e[i].tolist()]) for i in range(a.shape[0])]
+    )
+
+
+def _refined(
+    mats: QPMatrices,
+    rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    idx: np.ndarray,
+    x: np.ndarray,
+    lam: np.ndarray,
+) -> np.ndarray:
+    """``x`` refined on the active set ``idx``: the KKT system's residuals computed
+    exactly (then rounded), corrections by the same least-squares solves in float64.
+
+    The active-set system is solved on rows normalised and scaled by P^{-½}, each entry
+    rounded: on rows nearly parallel in y (a soft row against an opposite hard row
+    with ρ‖p‖² ~ 1e11, say) that rounding alone moves the solution by cond·ε, some 1e-7
+    relative. Iterative refinement with residuals in higher precision (Higham, *Accuracy
+    and Stability of Numerical Algorithms*, 2nd ed., §12.1) computes the residuals of
+    the problem as stated, ``g = Pw + c + A_Aᵀμ`` and ``r = b_A − A_A w`` with μ = λ/‖a‖
+    (the multipliers of the original rows), each correctly rounded from exact products
+    (the multiplier terms of two opposite rows cancel by a factor ρ‖p‖s/‖v‖, too much
+    for 80-bit arithmetic), and solves ``P dw + A_Aᵀdμ = −g``, ``A_A dw = r`` in the
+    scaled variables: ``dy = s + B⁺(r/‖a‖ − B s)``, ``dλ = (Bᵀ)⁺(s − dy)`` with
+    ``s = −g/√P``. It converges while cond(B)·ε ≪ 1, to about the float64 point nearest
+    the exact solution; the solves' rounding only slows it.
+    """
+    if idx.size == 0:
+        return x
+    unit, norms, a_all, b_all = rows
+    d = np.diag(mats.P).astype(float)
+    root = np.sqrt(d)
+    bmat = unit[idx] / root
+    singular = np.linalg.svd(bmat, compute_uv=False)
+    if singular[-1] > REFINE_CONDITION**-1 * singular[0]:
+        return x  # well conditioned: the float64 solve is already within cond·ε ≤ 1e-12
+    a_o, b_o = a_all[idx], b_all[idx]
+    w, mu = x.copy(), lam / norms[idx]
+    stacked_t = np.hstack([np.diag(d), a_o.T])  # g = [P | A_Aᵀ] (w, μ) + c
+    for _ in range(REFINE_ROUNDS):
+        z = np.concatenate([w, mu])
+        big = max(float(np.abs(z).max(initial=0.0)), float(np.abs(stacked_t).max(initial=0.0)))
+        if not big < _SPLIT_LIMIT:
+            return x
+        g = _exact_rows(mats.c, stacked_t, z)
+        r = _exact_rows(b_o, -a_o, w)
+        s = -g / root
+        rn = r / norms[idx]
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(rn))):
+            return x
+        dy = s + np.linalg.lstsq(bmat, rn - bmat @ s, rcond=None)[0]
+        dlam = np.linalg.lstsq(bmat.T, s - dy, rcond=None)[0]
+        step = dy / root
+        w, mu = w + step, mu + dlam / norms[idx]
+        if float(np.abs(step).max(initial=0.0)) <= 1e-17 * (1.0 + float(np.abs(w).max())):
+            break
+    return w if np.all(np.isfinite(w)) else x
 
 
 def _independent(a: np.ndarray, active: set[int], j: int) -> bool:
@@ -118,7 +211,7 @@ def polish(problem: ICBFProblem, w: np.ndarray) -> tuple[np.ndarray | None, str]
     w = np.asarray(w, dtype=float).reshape(-1)
     if w.shape != (d.size,) or not np.all(np.isfinite(w)):
         return None, f"the point has shape {w.shape} or is not finite"
-    a, b = _constraints(problem)
+    a, b, norms, a_all, b_all = _constraints(problem, mats)
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         return None, "a constraint is not finite after normalisation"
     c = mats.c
@@ -163,6 +256,12 @@ def polish(problem: ICBFProblem, w: np.ndarray) -> tuple[np.ndarray | None, str]
                 return None, f"constraint {j} is violated but depends on the active ones"
             active_set.add(j)
             continue
+        with np.errstate(all="ignore"):
+            sharp = _refined(mats, (a, norms, a_all, b_all), idx, x, lam)
+            outside = a @ sharp - b
+        outside[idx] = -np.inf
+        if float(np.max(outside, initial=-np.inf)) <= POLISH_PRIMAL_TOL * scale:
+            return sharp, ""
         return x, ""
     return None, f"the active set did not settle in {rounds} rounds"
 
@@ -176,7 +275,9 @@ def polished_answer(
     is replaced by the exact optimum of its active set; where the polish finds
     none, the claim cannot be confirmed to the back-end's 1e-6 agreement bar
     and the answer is the fallback v with status ``solver-failed`` and the
-    reason in the message.
+    reason in the message. A polished point that violates a hard row or bound by
+    more than ``REFINE_TOL`` on a problem ``hard_feasible`` calls infeasible is the
+    fallback with status ``infeasible``, as in ``finalize``.
     """
     raw = finalize(problem, w, name, elapsed, message=message, refine=False)
     if not raw.optimal or w is None:
@@ -188,5 +289,9 @@ def polished_answer(
     sol = finalize(problem, exact, name, elapsed, message=message, refine=False)
     if not sol.optimal:
         note = f"{name}'s polished point failed the honesty rule ({sol.message})"
+        return finalize(problem, None, name, elapsed, message=note)
+    if feasibility_violation(problem, sol.v) > REFINE_TOL and not _feasible_quietly(problem):
+        # within tolerance of rows that admit no v by the library's one test (as finalize)
+        note = f"{name} returned a point within tolerance of hard rows that admit no v"
         return finalize(problem, None, name, elapsed, message=note)
     return sol

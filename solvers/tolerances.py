@@ -2,7 +2,9 @@
 
 Every row test is scaled by ``1 + |q_i|`` and every bound test by
 ``1 + |bound|``, so a tolerance reads as a relative error for large data and
-an absolute one for small data.
+an absolute one for small data. A hard row's violation is first reduced by the
+rounding error of its residual, ``RESIDUAL_ROUNDING · Σ_j |p_ij v_j|``: a residual
+below the error of computing it is zero.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ __all__ = [
     "KKT_ACTIVE_TOL",
     "OPTIMALITY_TOL",
     "REFINE_TOL",
+    "RESIDUAL_ROUNDING",
     "SLACK_TOL",
 ]
 
@@ -22,6 +25,13 @@ FEASIBILITY_TOL = 1e-6
 
 ACTIVE_TOL = 1e-6
 """Residual (scaled) under which a row or bound counts as active and may carry a multiplier."""
+
+RESIDUAL_ROUNDING = 64 * 2.0**-52
+"""Relative rounding error allowed in a row residual ``p_iᵀv − q_i``: its float64 value is
+within about m·ε·Σ_j |p_ij v_j| of the exact one, so a violation below
+``RESIDUAL_ROUNDING · Σ_j |p_ij v_j|`` is not one. Beside a row of norm 1e30 the optimum
+rounded to float64 misses the row by ~1e7 in its own units; the allowance keeps the rule
+from rejecting it (and from demanding points strictly inside such rows)."""
 
 SLACK_TOL = 1e-9
 """Slack above which a solve counts as relaxed."""

@@ -677,3 +677,124 @@ def test_the_refinement_is_silent_and_cannot_raise_on_overflowing_rows() -> None
         warnings.simplefilter("error")
         sol = finalize(problem, np.array([0.0, 1.0 - 1e-8]), "test", 0.0)
     assert sol.optimal and abs(sol.v[1] - 1.0) <= 2e-8  # the raw point or the polished one
+
+
+# --------------------------------------------------------------------------- exactness
+# A soft row against the exactly opposite hard row (as the fuzz draws them): with
+# t = pᵀv the problem is min t²/‖p‖² + ρ(q₁ − t)² over t ≤ −q₂, so v* = t*·p/‖p‖² with
+# t* = min(ρq₁‖p‖²/(1 + ρ‖p‖²), −q₂): a closed form in rational arithmetic. At ρ‖p‖² ~ 1e11
+# the active-set solve in float64 is some 1e-7 off it (every float64 method, the float64
+# reference included); the polish's refinement and the fuzz's exact reference are not.
+OPPOSITE_P = np.array(
+    [-96.11052693212098, 244.34586406087556, -593.4404131347487, -55.2300402846252]
+)
+
+
+def _opposite(rho: float) -> tuple[ICBFProblem, np.ndarray]:
+    from fractions import Fraction
+
+    q1, q2 = 0.6780694938653441, 2.2085897191976
+    problem = ICBFProblem(
+        p=[OPPOSITE_P, -OPPOSITE_P], q=[q1, q2], soft=[True, False], slack_weight=rho,
+        slack_mode="penalty",
+    )  # fmt: skip
+    norm2 = sum(Fraction(x) ** 2 for x in OPPOSITE_P.tolist())
+    t = min(Fraction(rho) * Fraction(q1) * norm2 / (1 + Fraction(rho) * norm2), -Fraction(q2))
+    return problem, np.array([float(t * Fraction(x) / norm2) for x in OPPOSITE_P.tolist()])
+
+
+@pytest.mark.parametrize("rho", [1e3, 1e5, 1e6])
+def test_exact_optimum_matches_the_rational_closed_form(rho: float) -> None:
+    from solvers.study.exact import exact_optimum
+
+    problem, v_star = _opposite(rho)
+    ref = reference_solution(problem)
+    w = exact_optimum(problem, [np.concatenate([ref.v, ref.slack[:1]])])
+    assert w is not None
+    np.testing.assert_array_equal(w[:4], v_star)  # both are the rounded rational optimum
+
+
+@pytest.mark.parametrize("rho", [1e5, 1e6])
+def test_refined_polish_reaches_the_exact_optimum_of_opposite_rows(rho: float) -> None:
+    problem, v_star = _opposite(rho)
+    claimed = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name in ("quadprog", "clarabel", "highs", "piqp"):
+            if name not in solvers.available_solvers():
+                continue
+            sol = solve(problem, name)
+            if sol.optimal:
+                claimed += 1
+                err = float(np.abs(sol.v - v_star).max()) / max(1.0, float(np.abs(v_star).max()))
+                assert err <= 1e-14, (name, err)  # was ~1e-7 without the refinement
+    assert claimed, "no back-end claimed an optimum"
+
+
+def test_a_point_within_tolerance_of_an_infeasible_problem_is_called_infeasible() -> None:
+    from solvers._finalize import finalize
+
+    problem = NEARLY_FEASIBLE
+    corner = np.where(problem.p[0] > 0, problem.upper, problem.lower)  # misses by 1e-9..1e-6
+    w = np.concatenate([corner, [0.0]]) if problem.n_vars > problem.m else corner
+    sol = finalize(problem, w, "test", 0.0)
+    assert sol.status is solvers.Status.INFEASIBLE and not sol.optimal, sol
+    assert finalize(problem, w, "test", 0.0, refine=False).optimal  # the rule alone accepts it
+
+
+# Found by bench/fuzz_solvers.py: rows of norm 3e30 and 2e150 beside rows of norm 1e-150 and
+# 2e12. The exact optimum, rounded to float64, misses the 3e30 row by ~5e7 in its own units
+# (‖p‖·ulp(v)), 72 times FEASIBILITY_TOL·(1 + |q|): without the allowance for a residual's
+# rounding the rule rejected it and kept daqp_direct's point, 2.2e-7 from the optimum.
+HUGE_ROWS = ICBFProblem(
+    p=[
+        [1.5580328792398792e30, 1.6633117981416203e30,
+         1.3041469845529534e30, -6.647140370830414e29],
+        [-3.335273815928861e149, -8.439143488187443e149,
+         -1.8753904023013586e150, 9.193677058849356e149],
+        [8.165480755062053e-152, 1.8153391836748207e-151,
+         -7.253357945071547e-151, -5.1448909554370827e-151],
+        [-949151921032.1046, -82335993039.309, -460726632791.50165, 2084007812603.5232],
+    ],
+    q=[702630.0399337568, 431910.82419854956, -3146906.736977025, 1837956.2175882724],
+    v_lb=[-9.388951660282753e156, -np.inf, -2.2099789907790182e156, -np.inf],
+    v_ub=[2.0216311115150566e156, np.inf, 1.2824560949825312e156, 9.436978913667049e156],
+    slack_weight=495615.33025893924,
+)  # fmt: skip
+
+
+def test_the_rule_allows_a_residual_its_own_rounding_error() -> None:
+    from solvers._finalize import finalize
+    from solvers.study.exact import exact_optimum
+
+    ref = reference_solution(HUGE_ROWS)
+    exact = exact_optimum(HUGE_ROWS, [ref.v])
+    assert exact is not None
+    row = HUGE_ROWS.p[0] @ exact - HUGE_ROWS.q[0]
+    assert row < -1e-6 * (1.0 + abs(HUGE_ROWS.q[0]))  # "violated" in the rule's units
+    assert finalize(HUGE_ROWS, exact, "test", 0.0, refine=False).optimal
+    sol = solve(HUGE_ROWS, "daqp_direct")
+    assert sol.optimal
+    err = float(np.abs(sol.v - exact).max()) / max(1.0, float(np.abs(exact).max()))
+    assert err <= 1e-8, err
+
+
+def test_a_claim_off_a_wrong_float_reference_is_judged_on_the_exact_optimum() -> None:
+    from dataclasses import replace
+
+    problem, v_star = _opposite(1e3)
+    sol = solve(problem, "daqp_direct")
+    assert sol.optimal
+    ref = reference_solution(problem)
+    counts = FuzzCounts()
+    check_solution("daqp_direct", problem, sol, replace(ref, v=ref.v + 1e-6), counts)
+    row = counts.counts["daqp_direct"]
+    assert row["exact_reference"] == 1 and counts.failures() == 0 and row["within_tolerance"] == 0
+    # a claim that is off the exact optimum still counts against it
+    off = replace(sol, v=sol.v + 1e-6 * np.sign(OPPOSITE_P) * -1.0)
+    counts = FuzzCounts()
+    check_solution("daqp_direct", problem, off, replace(ref, v=ref.v + 1e-6), counts)
+    assert counts.counts["daqp_direct"]["exact_reference"] == 1
+    assert (
+        counts.total("disagree") + counts.total("dishonest") + counts.total("within_tolerance") == 1
+    )

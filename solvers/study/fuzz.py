@@ -57,7 +57,8 @@ from ..exceptions import ProblemError
 from ..fallback import null_rows_as_zero
 from ..problem import ICBFProblem
 from ..registry import available_solvers, solve
-from ..tolerances import FEASIBILITY_TOL
+from ..tolerances import FEASIBILITY_TOL, RESIDUAL_ROUNDING
+from .exact import exact_optimum
 from .reference import kkt_residual, reference_solution
 
 __all__ = [
@@ -97,7 +98,11 @@ for a core."""
 FAILURES = ("nan", "dishonest", "disagree", "wrong_infeasible", "raised", "over_time_limit")
 """The counts that should all be zero."""
 
-COUNTS = ("trials", "optimal", "within_tolerance", *FAILURES)
+COUNTS = ("trials", "optimal", "within_tolerance", "exact_reference", *FAILURES)
+"""Every count; ``exact_reference`` counts the claims judged against the exact rational
+optimum (``solvers.study.exact``) because they missed the float64 reference by more than
+the agreement bar (informational: such a claim then counts as nothing else when it
+meets the bar against the exact optimum)."""
 
 
 def agreement_tol(name: str) -> float:
@@ -118,7 +123,8 @@ class FuzzCounts:
     def add(self, name: str, kind: str, problem: Any = None, message: str = "") -> None:
         row = self.counts.setdefault(name, dict.fromkeys(COUNTS, 0))
         row[kind] += 1
-        if kind not in ("trials", "optimal") and len(self.examples) < self.keep:
+        informational = ("trials", "optimal", "exact_reference")
+        if kind not in informational and len(self.examples) < self.keep:
             self.examples.append((kind, name, _describe(problem), message[:300]))
 
     def timed(self, name: str, seconds: float) -> None:
@@ -277,7 +283,10 @@ def check_solution(name: str, problem: ICBFProblem, sol: Any, ref: Any, counts: 
     # tolerance holds for every v (as for the reference)
     read = null_rows_as_zero(problem)
     hard = ~read.soft
-    row_gap = (read.q - read.p @ v)[hard] / (1.0 + np.abs(read.q[hard]))
+    short = (read.q - read.p @ v)[hard]  # the honesty rule's measure (solvers.certify)
+    rounding = RESIDUAL_ROUNDING * (np.abs(read.p[hard]) @ np.abs(v))
+    short = np.where(short > 0.0, np.maximum(short - rounding, 0.0), short)
+    row_gap = short / (1.0 + np.abs(read.q[hard]))
     box = np.maximum(problem.lower - v, v - problem.upper)
     bad = max(float(np.max(row_gap, initial=0.0)), float(np.max(box, initial=0.0)))
     if not ref.feasible:
@@ -301,9 +310,21 @@ def check_solution(name: str, problem: ICBFProblem, sol: Any, ref: Any, counts: 
 
             eff = effective_problem(problem)
             w = np.concatenate([v, eff.minimal_slack(v)[eff.soft]])
+            ref_obj = ref.objective
+            exact = exact_optimum(
+                null_rows_as_zero(eff), [w, np.concatenate([ref.v, ref.slack[eff.soft]])]
+            )
+            if exact is not None:
+                # the float64 reference may be the one that is off: judge on the exact optimum
+                counts.add(name, "exact_reference")
+                v_exact = exact[: eff.m]
+                err = float(np.abs(v - v_exact).max()) / max(1.0, float(np.abs(v_exact).max()))
+                if err <= agreement_tol(name):
+                    return
+                ref_obj = eff.objective(v_exact, eff.minimal_slack(v_exact))
             kkt = kkt_residual(eff.matrices(), w).worst
             obj = eff.objective(v, eff.minimal_slack(v))
-            if obj <= ref.objective * (1.0 + 1e-9) + 1e-12:
+            if obj <= ref_obj * (1.0 + 1e-9) + 1e-12:
                 kind = "within_tolerance"  # feasible to tolerance and no worse than the optimum
             elif err > DISHONEST_ERROR and kkt > FUZZ_KKT_TOL:
                 kind = "dishonest"
