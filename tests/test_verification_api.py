@@ -100,6 +100,7 @@ BAD_SETTINGS = [
     (LipschitzSettings, {"F_lipschitz": -1.0}, "LipschitzSettings.F_lipschitz", "-1.0", ">= 0"),
     (ReportSettings, {"counterexamples": -1}, "ReportSettings.counterexamples", "-1", ">= 0"),
     (ReportSettings, {"figures": "yes"}, "ReportSettings.figures", "'yes'", "bool"),
+    (ReportSettings, {"axis_labels": "x (m)"}, "ReportSettings.axis_labels", "x (m)", "strings"),
     (VerifySettings, {"seed": -1}, "VerifySettings.seed", "-1", ">= 0"),
     (VerifySettings, {"threads": 0}, "VerifySettings.threads", "0", ">= 1"),
     (VerifySettings, {"dtype": torch.int64}, "VerifySettings.dtype", "torch.int64", "floating"),
@@ -167,6 +168,38 @@ def test_report_files_are_written_with_mode_0644(tmp_path):
         os.umask(old)
     for key in ("json", "html", "npz"):
         assert stat.S_IMODE(os.stat(paths[key]).st_mode) == 0o644, key
+
+
+def test_axis_labels_reach_the_report_and_must_name_every_coordinate(tmp_path):
+    import safefilter as sf
+    from safefilter.systems import axis_labels
+
+    def h(x, u):
+        return 1.0 - (x * x).sum(-1) - (u * u).sum(-1)
+
+    labels = ("position x (m)", "speed u (m/s)")
+    settings = dataclasses.replace(
+        _quiet(CheckSettings(), 8), report=ReportSettings(qp_crosscheck=0, axis_labels=labels)
+    )
+    args = (h, lambda x, u: u.clone(), lambda x, u: -u, ([-1.0], [1.0]), ([-1.0], [1.0]))
+    report = verify_icbf(*args, settings=settings, command=["test"])
+    assert report.to_json()["settings"]["axis_labels"] == list(labels)
+    assert report.figures()  # the figures are drawn with them
+    short = dataclasses.replace(settings, report=ReportSettings(axis_labels=labels[:1]))
+    with pytest.raises(ProblemError, match="axis_labels must name the 1 \\+ 1 coordinates"):
+        verify_icbf(*args, settings=short, command=["test"])
+    # every built-in system names each of its coordinates, with a unit in parentheses
+    systems = [sf.Vehicle(), sf.AdaptiveCruiseControl(), sf.systems.Quadrotor()]
+    systems += [sf.systems.QuadrotorPendulum(), sf.systems.DoubleIntegrator(dim=3)]
+    for system in systems:
+        names = axis_labels(system)
+        assert len(names) == system.state_dim + system.input_dim, system.name
+        assert len(set(names)) == len(names) and all("(" in t and t.endswith(")") for t in names)
+    assert axis_labels(object.__new__(type("Bare", (), {"state_dim": 2, "input_dim": 1}))) == (
+        "x0",
+        "x1",
+        "u0",
+    )
 
 
 # -------------------------------------------------------- a user's own plain torch barrier

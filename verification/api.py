@@ -140,6 +140,12 @@ def verify_icbf(
         t0 = time.perf_counter()
         box = ProductBox(x_box, u_box)
         settings.checks.bounds(box.m)  # the bound vectors must have m components
+        labels = settings.report.axis_labels
+        if labels is not None and len(labels) != box.n + box.m:
+            raise ProblemError(
+                f"ReportSettings.axis_labels must name the {box.n} + {box.m} coordinates of "
+                f"(x, u), got {len(labels)}: {labels!r}"
+            )
         # 1. sample
         sampler = make_sampler(box, settings.sampling, settings.seed)
         dtype = settings.dtype or model_dtype(h)
@@ -266,6 +272,9 @@ def build_report(
             "seed": int(settings.seed),
             "lipschitz_pairs": int(settings.lipschitz.pairs),
             "lipschitz_safety": float(settings.lipschitz.safety),
+            "axis_labels": (
+                None if settings.report.axis_labels is None else list(settings.report.axis_labels)
+            ),
         },
         lipschitz=lipschitz,
         certificates=certificates,

@@ -248,9 +248,9 @@ class VerificationReport:
 
         fd = self.figure_data
         box = self.settings["sampler"]["box"]
-        names = [f"x{j}" for j in range(len(box["x_lo"]))] + [
-            f"u{j}" for j in range(len(box["u_lo"]))
-        ]
+        names = self.settings.get("axis_labels") or (
+            [f"x{j}" for j in range(len(box["x_lo"]))] + [f"u{j}" for j in range(len(box["u_lo"]))]
+        )
         for key, title in (("x", "h over an x-plane"), ("u", "h over the u-plane")):
             pl = fd.get("planes", {}).get(key)
             if pl is None:
@@ -323,7 +323,10 @@ class VerificationReport:
             fig.colorbar(img, ax=ax, label="certified fraction of S cells (empirical L)")
             ax.set_xlabel(names[0])
             ax.set_ylabel(names[1])
-            ax.set_title("certified cells, projected on (x0, x1); grey = no S cell", fontsize=8)
+            ax.set_title(
+                f"certified cells, projected on ({names[0]}, {names[1]}); grey = no S cell",
+                fontsize=8,
+            )
             ax.set_facecolor("0.8")
             figs["certified"] = encode(fig)
         return figs

@@ -324,8 +324,17 @@ class ReportSettings:
     figures: bool = True
     """Evaluate the 121 × 121 planes of h and of the violations shown in report.html."""
 
+    axis_labels: tuple[str, ...] | None = None
+    """Labels with units of (x, u)'s n + m coordinates for the figures' axes (a system's
+    ``safefilter.systems.axis_labels``); None: x0, …, u0, …."""
+
     def __post_init__(self) -> None:
         own = "ReportSettings"
+        labels = self.axis_labels
+        if labels is not None:
+            if isinstance(labels, str) or not all(isinstance(t, str) for t in labels):
+                raise _error(own, "axis_labels", labels, "None or a sequence of strings")
+            object.__setattr__(self, "axis_labels", tuple(labels))
         _int_at_least(own, "counterexamples", self.counterexamples, 0)
         _int_at_least(own, "qp_crosscheck", self.qp_crosscheck, 0)
         if self.qp_solver is not None and not (isinstance(self.qp_solver, str) and self.qp_solver):

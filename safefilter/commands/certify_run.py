@@ -26,6 +26,8 @@ import sys
 import time
 from typing import Any
 
+from ..systems.base import axis_labels
+
 __all__ = ["certify_run"]
 
 
@@ -37,20 +39,6 @@ def _model_error(args: argparse.Namespace, run: Any) -> tuple[float, str | None]
         return me.epsilon, me.source
     eps = float(args.model_error)
     return eps, (None if eps == 0 else "given with --model-error")
-
-
-AXIS_NAMES = {
-    "vehicle": ("x (m)", "y (m)", "heading ψ (rad)", "speed v (m/s)", "steering δ (rad)"),
-    "double_integrator": ("x (m)", "y (m)", "ẋ (m/s)", "ẏ (m/s)", "a_x (m/s²)", "a_y (m/s²)"),
-}
-"""Axis labels with units of the report's figures, (x, u) of the built-in systems."""
-
-
-def _axis_names(system: Any, n: int, m: int) -> tuple[str, ...]:
-    names = AXIS_NAMES.get(str(system.name))
-    if names is not None and len(names) == n + m:
-        return names
-    return tuple([f"x{j}" for j in range(n)] + [f"u{j}" for j in range(m)])
 
 
 def certify_run(args: argparse.Namespace, run: Any) -> int:
@@ -76,7 +64,7 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
             max_cells=args.max_cells,
             seed=args.seed,
             progress=not args.no_progress,
-            names=_axis_names(system, len(xb.lo), len(ub.lo)),
+            names=axis_labels(system, len(xb.lo), len(ub.lo)),
         )
     except (SafeFilterError, ValueError) as err:
         print(f"safefilter verify --certify: {err}", file=sys.stderr)

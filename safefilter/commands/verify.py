@@ -215,11 +215,13 @@ def main(argv: list[str] | None = None) -> int:
     from learning.data import load_dataset
     from learning.phi import LearnedPhi
     from safefilter.cli import executor_options
+    from safefilter.systems import axis_labels
     from solvers.atomic_io import atomic_write_text
     from solvers.exceptions import SafeFilterError
     from verification import (
         CheckSettings,
         LipschitzSettings,
+        ReportSettings,
         SamplingSettings,
         VerifySettings,
         system_labels,
@@ -266,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
                 **({} if args.eval_batch is None else {"eval_batch": args.eval_batch}),
             ),
             lipschitz=LipschitzSettings(pairs=args.lipschitz_pairs),
+            report=ReportSettings(axis_labels=axis_labels(system, len(xb.lo), len(ub.lo))),
             seed=args.seed,
             threads=args.threads,
             progress=not args.no_progress,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .acc import ACCBarrier, AdaptiveCruiseControl
-from .base import PositionGoalSystem, position_index
+from .base import PositionGoalSystem, axis_labels, position_index
 from .double_integrator import DoubleIntegrator, DoubleIntegratorBarrier
 from .obstacles import PAPER_VEHICLE_OBSTACLES, Obstacles, random_layout
 from .quadrotor import HighOrderObstacleBarrier, Quadrotor, QuadrotorGoToGoal
@@ -28,6 +28,7 @@ __all__ = [
     "VehicleBarrier",
     "VehicleGoToGoal",
     "make_system",
+    "axis_labels",
     "position_index",
     "random_layout",
 ]

@@ -45,6 +45,16 @@ class AdaptiveCruiseControl:
     input_dim: int = 1
 
     @property
+    def state_labels(self) -> tuple[str, ...]:
+        """Names of x's coordinates with their units (axis labels of figures, reports)."""
+        return ("speed v (m/s)", "gap z (m)")
+
+    @property
+    def input_labels(self) -> tuple[str, ...]:
+        """Names of u's coordinates with their units."""
+        return ("wheel force u (N)",)
+
+    @property
     def max_force(self) -> float:
         """c M g (N)."""
         return self.force_ratio * self.mass * self.gravity

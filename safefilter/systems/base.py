@@ -10,7 +10,7 @@ from ..protocols import Barrier
 from ..sets import Ball, Box
 from .obstacles import Obstacles
 
-__all__ = ["PositionGoalSystem", "position_index"]
+__all__ = ["PositionGoalSystem", "axis_labels", "position_index"]
 
 
 @runtime_checkable
@@ -43,3 +43,18 @@ def position_index(system: Any) -> tuple[int, ...]:
     identity (works for any linear selection of the state)."""
     pos = np.asarray(system.position(np.eye(system.state_dim)))  # (n, d)
     return tuple(int(np.argmax(np.abs(pos[:, j]))) for j in range(pos.shape[1]))
+
+
+def axis_labels(system: Any, n: int | None = None, m: int | None = None) -> tuple[str, ...]:
+    """Labels with units of ``(x, u)``'s coordinates: the system's ``state_labels`` and
+    ``input_labels`` where it has them for n states and m inputs (default: its own
+    sizes), else ``x0, …, u0, …``."""
+    n = int(system.state_dim if n is None else n)
+    m = int(system.input_dim if m is None else m)
+    states = tuple(getattr(system, "state_labels", ()) or ())
+    inputs = tuple(getattr(system, "input_labels", ()) or ())
+    if len(states) != n:
+        states = tuple(f"x{j}" for j in range(n))
+    if len(inputs) != m:
+        inputs = tuple(f"u{j}" for j in range(m))
+    return states + inputs

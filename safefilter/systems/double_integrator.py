@@ -18,6 +18,9 @@ from .obstacles import Obstacles
 __all__ = ["DoubleIntegrator", "DoubleIntegratorBarrier"]
 
 
+_AXES = ("x", "y", "z")
+
+
 @dataclass(frozen=True, eq=False)
 class DoubleIntegrator:
     """``ẋ = (ṗ, u)`` in ``dim`` dimensions; U is the ball of ``input_radius``."""
@@ -39,6 +42,20 @@ class DoubleIntegrator:
     def input_dim(self) -> int:
         """d."""
         return self.dim
+
+    @property
+    def state_labels(self) -> tuple[str, ...]:
+        """Names of x's coordinates with their units (axis labels of figures, reports)."""
+        axes = _AXES if self.dim <= len(_AXES) else tuple(f"p{i}" for i in range(self.dim))
+        return tuple(f"{a} (m)" for a in axes[: self.dim]) + tuple(
+            f"{a}̇ (m/s)" for a in axes[: self.dim]
+        )
+
+    @property
+    def input_labels(self) -> tuple[str, ...]:
+        """Names of u's coordinates with their units."""
+        axes = _AXES if self.dim <= len(_AXES) else tuple(f"p{i}" for i in range(self.dim))
+        return tuple(f"a_{a} (m/s²)" for a in axes[: self.dim])
 
     @property
     def input_set(self) -> Ball:

@@ -195,6 +195,20 @@ airframe drifts out of the box and F_θ never sees the states the closed loop vi
 (measured on the ``small`` run: median 10 s rollout position error 348 m)."""
 
 
+QUADROTOR_STATE_LABELS = (
+    "p_x (m)", "p_y (m)", "p_z (m)", "body velocity u (m/s)", "body velocity v (m/s)",
+    "body velocity w (m/s)", "roll φ (rad)", "pitch θ (rad)", "yaw ψ (rad)",
+    "roll rate p (rad/s)", "pitch rate q (rad/s)", "yaw rate r (rad/s)",
+)  # fmt: skip
+"""Names and units of the quadrotor's 12 states, in order."""
+
+QUADROTOR_INPUT_LABELS = (
+    "thrust u_F (mg, from hover)", "torque u_x (normalized)", "torque u_y (normalized)",
+    "torque u_z (normalized)",
+)  # fmt: skip
+"""The quadrotor's normalized inputs (F = mg(1 + u_F), τ_i = s_i u_i)."""
+
+
 @dataclass(frozen=True, eq=False)
 class Quadrotor:
     """Beard's quadrotor (12 states, 4 normalized inputs) among spherical obstacles.
@@ -224,6 +238,16 @@ class Quadrotor:
     random_feedback: bool = RANDOM_FEEDBACK  # D_F exploration with feedback (ditto)
     state_dim: int = 12
     input_dim: int = 4
+
+    @property
+    def state_labels(self) -> tuple[str, ...]:
+        """Names of x's coordinates with their units (axis labels of figures, reports)."""
+        return QUADROTOR_STATE_LABELS
+
+    @property
+    def input_labels(self) -> tuple[str, ...]:
+        """Names of u's coordinates with their units."""
+        return QUADROTOR_INPUT_LABELS
 
     def __post_init__(self) -> None:
         _check_airframe(self, ("mass",))

@@ -51,6 +51,8 @@ import numpy as np
 from ..sets import Ball, Box
 from .obstacles import Obstacles, random_layout
 from .quadrotor import (
+    QUADROTOR_INPUT_LABELS,
+    QUADROTOR_STATE_LABELS,
     RANDOM_FEEDBACK,
     RANDOM_INPUT_SCALE,
     HighOrderObstacleBarrier,
@@ -100,6 +102,21 @@ class QuadrotorPendulum:
     random_feedback: bool = RANDOM_FEEDBACK  # D_F exploration with feedback (ditto)
     state_dim: int = 16
     input_dim: int = 4
+
+    @property
+    def state_labels(self) -> tuple[str, ...]:
+        """Names of x's coordinates with their units (axis labels of figures, reports)."""
+        return QUADROTOR_STATE_LABELS + (
+            "swing α (rad)",
+            "swing β (rad)",
+            "swing rate α̇ (rad/s)",
+            "swing rate β̇ (rad/s)",
+        )
+
+    @property
+    def input_labels(self) -> tuple[str, ...]:
+        """Names of u's coordinates with their units."""
+        return QUADROTOR_INPUT_LABELS
 
     def __post_init__(self) -> None:
         _check_airframe(self, ("mass", "load_mass", "cable_length"))

@@ -39,6 +39,16 @@ class Vehicle:
     the steering δ, which alone sets the path's curvature tan δ / L; the speed gives way."""
 
     @property
+    def state_labels(self) -> tuple[str, ...]:
+        """Names of x's coordinates with their units (axis labels of figures, reports)."""
+        return ("X (m)", "Y (m)", "heading ψ (rad)")
+
+    @property
+    def input_labels(self) -> tuple[str, ...]:
+        """Names of u's coordinates with their units."""
+        return ("speed v (m/s)", "steering δ (rad)")
+
+    @property
     def input_set(self) -> Ball:
         """U = {‖u‖ ≤ input_radius}."""
         return Ball(np.zeros(2), self.input_radius)
