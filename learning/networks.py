@@ -320,13 +320,18 @@ class PolicyNet(nn.Module):
 
         The features and the MLP carry the tangent forward (``MLP.tangent``); the
         saturation, a function of the m outputs only, is differentiated by
-        ``safefilter.torch_models.jvp`` on that small graph.
+        ``safefilter.torch_models.jvp`` on that small graph. As that function, the
+        results are part of the graph only when grad mode is on and x or v requires
+        grad; v is taken in x's dtype.
         """
         _check_batch("x", x, self.state_dim)
         _check_batch("v", v, self.state_dim)
-        f, tf = self.features.tangent(x, v)
-        y, ty = self.mlp.tangent(f, tf)
-        z, tz = self.out_mean + self.out_std * y, self.out_std * ty
+        # as safefilter.torch_models.jvp: part of the graph only when x or v asks for it
+        outer = torch.is_grad_enabled() and (x.requires_grad or v.requires_grad)
+        with torch.set_grad_enabled(outer):
+            f, tf = self.features.tangent(x, v.to(x.dtype))
+            y, ty = self.mlp.tangent(f, tf)
+            z, tz = self.out_mean + self.out_std * y, self.out_std * ty
         if self.saturation is None:
             return z, tz
         return jvp(self.saturate, z, tz)

@@ -64,7 +64,7 @@ class FilterResult:
 
 
 NON_FINITE_INPUT = "non-finite-input"
-"""Flag: x, u or u_nominal held NaN/inf or an entry beyond ``DOMAIN_LIMIT``."""
+"""Flag: x, u or u_nominal held NaN/inf or had a norm beyond ``DOMAIN_LIMIT``."""
 MODEL_ERROR = "model-error"
 """Flag: F, h, φ or a gradient returned NaN/inf, or raised an arithmetic error."""
 TIME_LIMIT = "time-limit"

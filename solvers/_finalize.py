@@ -142,7 +142,9 @@ def finalize(
                 r = 0.0
         elif r < 0.0:
             if r < -REFINE_TOL * tol:  # beyond the residual's own rounding error only
-                r = min(0.0, r + RESIDUAL_ROUNDING * _magnitude(p[i], v))
+                allowance = RESIDUAL_ROUNDING * _magnitude(p[i], v)
+                if allowance < math.inf:  # an overflowing row keeps its residual as it is
+                    r = min(0.0, r + allowance)
             loose = max(loose, -r / tol)
             if r < -FEASIBILITY_TOL * tol:
                 worst = max(worst, -r / tol)
@@ -166,8 +168,8 @@ def finalize(
             polished = finalize(problem, exact, solver, solve_time, iterations, message, False)
             if not polished.optimal:
                 polished = None
-        if polished is not None:
-            loose = feasibility_violation(problem, polished.v)
+        if polished is not None:  # infeasible only when neither point holds the rows
+            loose = min(loose, feasibility_violation(problem, polished.v))
         if loose > REFINE_TOL and not _feasible_quietly(problem):
             # by the library's one test no v satisfies the hard rows and bounds: a point
             # within FEASIBILITY_TOL of rows infeasible by less is not claimed as a solution
@@ -205,8 +207,12 @@ def _feasible_quietly(problem: ICBFProblem) -> bool:
 
 
 def _magnitude(row: np.ndarray, v: np.ndarray) -> float:
-    """``Σ_j |p_ij v_j|``: the size of the terms of a row's residual."""
-    return math.fsum(abs(a * x) for a, x in zip(row.tolist(), v.tolist()))
+    """``Σ_j |p_ij v_j|``: the size of the terms of a row's residual (inf where it
+    overflows)."""
+    try:
+        return math.fsum(abs(a * x) for a, x in zip(row.tolist(), v.tolist()))
+    except OverflowError:
+        return math.inf
 
 
 def _polished(problem: ICBFProblem, w: np.ndarray) -> np.ndarray | None:

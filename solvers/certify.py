@@ -57,8 +57,10 @@ def feasibility_violation(problem: ICBFProblem, v: np.ndarray) -> float:
     hard = ~problem.soft
     if np.any(hard):
         q, p = problem.q[hard], problem.p[hard]
-        rounding = RESIDUAL_ROUNDING * (np.abs(p) @ np.abs(v))
-        short = q - p @ v  # > 0 where the row is violated
+        with np.errstate(over="ignore", invalid="ignore"):
+            rounding = RESIDUAL_ROUNDING * (np.abs(p) @ np.abs(v))
+            rounding = np.where(np.isfinite(rounding), rounding, 0.0)  # overflow: no allowance
+            short = q - p @ v  # > 0 where the row is violated
         short = np.where(short > 0.0, np.maximum(short - rounding, 0.0), short)
         gap = short / (1.0 + np.abs(q))
         worst = max(worst, float(np.max(gap, initial=0.0)))

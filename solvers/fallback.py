@@ -97,8 +97,9 @@ def hard_feasible(problem: ICBFProblem) -> bool:
     ``q_i > NULL_ROW_Q_TOL·(1 + |q_i|)`` (the closed form's convention), else
     satisfied. This decides ``infeasible`` versus ``solver-failed`` and when
     the exact slack mode relaxes; a *returned point* is judged by the looser
-    ``FEASIBILITY_TOL`` (``solvers.certify``), so a point within tolerance of a
-    problem that is infeasible by less than that is still accepted as solved.
+    ``FEASIBILITY_TOL`` (``solvers.certify``). A point that violates a row or bound
+    by more than ``REFINE_TOL`` on a problem this calls infeasible, and that the
+    polish cannot replace, is answered ``infeasible`` (``solvers._finalize``).
 
     The answer is kept on the (immutable) problem, as its other derived data
     are, so the back-ends of one problem share one LP.

@@ -90,7 +90,9 @@ def _constraints(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``_original_rows`` as unit-norm rows, the rows' norms, and the original rows."""
     a, b = _original_rows(problem, mats)
-    norms = np.linalg.norm(a, axis=1)
+    # ‖a_j‖ as peak · ‖a_j / peak‖: a row of entries 1e200 has a finite norm
+    peak = np.abs(a).max(axis=1, initial=0.0)
+    norms = peak * np.linalg.norm(a / np.where(peak > 0, peak, 1.0)[:, None], axis=1)
     return a / norms[:, None], b / norms, norms, a, b
 
 
@@ -144,7 +146,9 @@ def _refined(
     for 80-bit arithmetic), and solves ``P dw + A_Aᵀdμ = −g``, ``A_A dw = r`` in the
     scaled variables: ``dy = s + B⁺(r/‖a‖ − B s)``, ``dλ = (Bᵀ)⁺(s − dy)`` with
     ``s = −g/√P``. It converges while cond(B)·ε ≪ 1, to about the float64 point nearest
-    the exact solution; the solves' rounding only slows it.
+    the exact solution; the solves' rounding only slows it. Of the iterates (the first
+    is ``x``) the one with the smallest exact residual is returned, so an iteration that
+    does not converge returns ``x`` or better; where a residual would overflow it stops.
     """
     if idx.size == 0:
         return x
@@ -156,26 +160,52 @@ def _refined(
     if singular[-1] > REFINE_CONDITION**-1 * singular[0]:
         return x  # well conditioned: the float64 solve is already within cond·ε ≤ 1e-12
     a_o, b_o = a_all[idx], b_all[idx]
-    w, mu = x.copy(), lam / norms[idx]
     stacked_t = np.hstack([np.diag(d), a_o.T])  # g = [P | A_Aᵀ] (w, μ) + c
-    for _ in range(REFINE_ROUNDS):
-        z = np.concatenate([w, mu])
-        big = max(float(np.abs(z).max(initial=0.0)), float(np.abs(stacked_t).max(initial=0.0)))
-        if not big < _SPLIT_LIMIT:
-            return x
-        g = _exact_rows(mats.c, stacked_t, z)
-        r = _exact_rows(b_o, -a_o, w)
-        s = -g / root
-        rn = r / norms[idx]
-        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(rn))):
-            return x
+    w, mu = x.copy(), lam / norms[idx]
+    best, best_err = x, np.inf
+    for round_ in range(REFINE_ROUNDS + 1):
+        residual = _kkt_residuals(mats, stacked_t, a_o, b_o, w, mu)
+        if residual is None:
+            break
+        s, rn = -residual[0] / root, residual[1] / norms[idx]
+        # the iterate's exact KKT residual, scaled as the polish's own tests
+        err = max(
+            float(np.abs(s).max(initial=0.0)) / (1.0 + float(np.abs(root * w).max(initial=0.0))),
+            float(np.abs(rn).max(initial=0.0)) / (1.0 + float(np.abs(w).max(initial=0.0))),
+        )
+        if err < best_err:
+            best, best_err = w, err  # the first iterate is x: never worse than the input
+        if round_ == REFINE_ROUNDS or err == 0.0:
+            break
         dy = s + np.linalg.lstsq(bmat, rn - bmat @ s, rcond=None)[0]
         dlam = np.linalg.lstsq(bmat.T, s - dy, rcond=None)[0]
-        step = dy / root
-        w, mu = w + step, mu + dlam / norms[idx]
-        if float(np.abs(step).max(initial=0.0)) <= 1e-17 * (1.0 + float(np.abs(w).max())):
+        w, mu = w + dy / root, mu + dlam / norms[idx]
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(mu))):
             break
-    return w if np.all(np.isfinite(w)) else x
+    return best
+
+
+def _kkt_residuals(
+    mats: QPMatrices,
+    stacked_t: np.ndarray,
+    a_o: np.ndarray,
+    b_o: np.ndarray,
+    w: np.ndarray,
+    mu: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(g, r)`` = ``(Pw + c + A_Aᵀμ, b_A − A_A w)``, each entry correctly rounded from
+    exact products; None where a product or a sum would overflow."""
+    z = np.concatenate([w, mu])
+    with np.errstate(all="ignore"):
+        scale_g = float(np.abs(stacked_t).max(initial=0.0)) * float(np.abs(z).max(initial=0.0))
+        scale_r = float(np.abs(a_o).max(initial=0.0)) * float(np.abs(w).max(initial=0.0))
+    worst = max(scale_g, scale_r, float(np.abs(mats.c).max(initial=0.0)), float(np.abs(b_o).max()))
+    if not worst * z.size < _SPLIT_LIMIT:  # every term, and every sum of them, stays finite
+        return None
+    try:
+        return _exact_rows(mats.c, stacked_t, z), _exact_rows(b_o, -a_o, w)
+    except (ArithmeticError, ValueError):  # math.fsum on an overflowing sum
+        return None
 
 
 def _independent(a: np.ndarray, active: set[int], j: int) -> bool:
@@ -257,7 +287,10 @@ def polish(problem: ICBFProblem, w: np.ndarray) -> tuple[np.ndarray | None, str]
             active_set.add(j)
             continue
         with np.errstate(all="ignore"):
-            sharp = _refined(mats, (a, norms, a_all, b_all), idx, x, lam)
+            try:
+                sharp = _refined(mats, (a, norms, a_all, b_all), idx, x, lam)
+            except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+                sharp = x  # the refinement is an improvement or nothing, never a failure
             outside = a @ sharp - b
         outside[idx] = -np.inf
         if float(np.max(outside, initial=-np.inf)) <= POLISH_PRIMAL_TOL * scale:
@@ -282,7 +315,11 @@ def polished_answer(
     raw = finalize(problem, w, name, elapsed, message=message, refine=False)
     if not raw.optimal or w is None:
         return raw
-    exact, why = polish(problem, np.asarray(w, dtype=float))
+    with np.errstate(all="ignore"):
+        try:
+            exact, why = polish(problem, np.asarray(w, dtype=float))
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as err:
+            exact, why = None, f"{type(err).__name__}: {err}"
     if exact is None:
         note = f"{name} claimed an optimum the active-set polish could not confirm: {why}"
         return finalize(problem, None, name, elapsed, message=note)

@@ -331,7 +331,7 @@ def test_compiled_state_out_of_domain_falls_back_like_numpy(tmp_path: Path) -> N
 @needs_cc
 def test_generated_fmax_fmin_keep_ieee_semantics(tmp_path: Path) -> None:
     """The generated file's fmax and fmin, rewritten as comparisons (so they inline),
-    against C99's fmax/fmin (numpy's np.fmax/np.fmin) on NaN, ±inf and ±0 pairs."""
+    against C99's fmax/fmin (numpy's np.fmax/np.fmin) on NaN and ±inf pairs."""
     import ctypes
 
     import casadi as ca

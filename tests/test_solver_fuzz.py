@@ -798,3 +798,22 @@ def test_a_claim_off_a_wrong_float_reference_is_judged_on_the_exact_optimum() ->
     assert (
         counts.total("disagree") + counts.total("dishonest") + counts.total("within_tolerance") == 1
     )
+
+
+def test_the_polish_and_the_rounding_allowance_survive_overflowing_rows() -> None:
+    from solvers._finalize import finalize
+    from solvers.polish import polish
+
+    # rows whose norm overflows float64 (1.4e200 · √2 is fine, Σ p² is not): the polish
+    # normalises them by their largest entry and finds the optimum v = (1e100, ~0)
+    problem = ICBFProblem([[1e200, -1e200], [1e200, 1e200]], [1e300, 1e300])
+    with np.errstate(all="raise"):
+        x, why = polish(problem, np.array([1e150, 1e150]))
+    assert why == "" and x is not None
+    assert np.all((problem.p @ x - problem.q) / problem.q >= -1e-12), problem.p @ x
+    # a row whose residual terms overflow (Σ|p_ij v_j| = 3e308): no allowance, no exception
+    wide = ICBFProblem([[1.5e308, -1.5e308]], [1.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sol = finalize(wide, np.array([1.0, 1.0]), "test", 0.0)
+    assert sol.status is solvers.Status.FALLBACK, sol  # p·v = 0 misses q = 1

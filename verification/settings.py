@@ -332,9 +332,13 @@ class ReportSettings:
         own = "ReportSettings"
         labels = self.axis_labels
         if labels is not None:
-            if isinstance(labels, str) or not all(isinstance(t, str) for t in labels):
+            try:
+                kept = None if isinstance(labels, str) else tuple(labels)
+            except TypeError:
+                kept = None
+            if kept is None or not all(isinstance(t, str) for t in kept):
                 raise _error(own, "axis_labels", labels, "None or a sequence of strings")
-            object.__setattr__(self, "axis_labels", tuple(labels))
+            object.__setattr__(self, "axis_labels", kept)
         _int_at_least(own, "counterexamples", self.counterexamples, 0)
         _int_at_least(own, "qp_crosscheck", self.qp_crosscheck, 0)
         if self.qp_solver is not None and not (isinstance(self.qp_solver, str) and self.qp_solver):

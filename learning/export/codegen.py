@@ -102,7 +102,7 @@ _FMIN = """casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 }
 """
 
-_HELPER = re.compile(r"^(casadi_real|casadi_int|void) (casadi_[a-z_]+\()", re.MULTILINE)
+_HELPER = re.compile(r"^(casadi_real|casadi_int|void) (casadi_[a-z0-9_]+\()", re.MULTILINE)
 
 
 MTIMES_SIGNATURE = "void casadi_mtimes_dense("

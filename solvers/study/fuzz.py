@@ -283,8 +283,10 @@ def check_solution(name: str, problem: ICBFProblem, sol: Any, ref: Any, counts: 
     # tolerance holds for every v (as for the reference)
     read = null_rows_as_zero(problem)
     hard = ~read.soft
-    short = (read.q - read.p @ v)[hard]  # the honesty rule's measure (solvers.certify)
-    rounding = RESIDUAL_ROUNDING * (np.abs(read.p[hard]) @ np.abs(v))
+    with np.errstate(over="ignore", invalid="ignore"):
+        short = (read.q - read.p @ v)[hard]  # the honesty rule's measure (solvers.certify)
+        rounding = RESIDUAL_ROUNDING * (np.abs(read.p[hard]) @ np.abs(v))
+        rounding = np.where(np.isfinite(rounding), rounding, 0.0)
     short = np.where(short > 0.0, np.maximum(short - rounding, 0.0), short)
     row_gap = short / (1.0 + np.abs(read.q[hard]))
     box = np.maximum(problem.lower - v, v - problem.upper)
