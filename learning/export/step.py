@@ -175,10 +175,10 @@ def _all_finite(z: Any) -> Any:
 
 
 def _in_domain(z: Any) -> Any:
-    """1 where every entry of z is finite and within ``DOMAIN_LIMIT`` (the sum catches
-    NaN, which ``mmax`` skips). The numpy filter tests the norm, ‖z‖₂ ≤ DOMAIN_LIMIT:
-    the two differ only for an update whose entries are within a factor √m of 1e100."""
-    return ca.logic_and(_all_finite(z), ca.mmax(ca.fabs(z)) <= DOMAIN_LIMIT)
+    """1 where z is finite with ``‖z‖₂ ≤ DOMAIN_LIMIT``, the numpy filter's test (the sum
+    catches NaN; a norm that overflows is inf, beyond the limit, as ``math.hypot``'s
+    value is there)."""
+    return ca.logic_and(_all_finite(z), ca.norm_2(z) <= DOMAIN_LIMIT)
 
 
 def _branch(
