@@ -22,6 +22,7 @@ from .solution import ICBFSolution, Status
 from .tolerances import (
     ACTIVE_TOL,
     FEASIBILITY_TOL,
+    KKT_ACTIVE_TOL,
     OPTIMALITY_TOL,
     REFINE_TOL,
     RESIDUAL_ROUNDING,
@@ -63,16 +64,20 @@ def finalize(
     message.
 
     An accepted point that is loose — a hard row or bound violated by more than
-    ``REFINE_TOL`` (scaled), or a KKT residual above it — is refined by the
-    active-set polish (``solvers.polish``): the exact optimum of the active set
-    the point suggests replaces it when that optimum passes the same rule, and
-    the point is kept as it is otherwise, unless it violates a hard row or bound by
-    more than ``REFINE_TOL`` and the problem is infeasible by ``solvers.hard_feasible``
-    (the test every back-end's "infeasible" comes from): then the status is
-    ``infeasible``. A tight point (a direct back-end on a
-    well-scaled problem) costs no polish. Without the refinement a point within
-    ``FEASIBILITY_TOL`` of a row of norm 1e150 beside rows of norm 1 can be 1e-6
-    from the optimum (docs/reliability.md "Fuzzing").
+    ``REFINE_TOL`` (scaled), a KKT residual above it, or a row or bound that the KKT
+    test may count as active (within ``KKT_ACTIVE_TOL``) although the point is farther
+    than ``REFINE_TOL`` from it (the optimum may then lie on it, up to
+    ``KKT_ACTIVE_TOL`` away) — is refined by the active-set polish
+    (``solvers.polish``): the exact optimum of the active set the point suggests
+    replaces it when that optimum passes the same rule, and the point is kept as it
+    is otherwise, unless it violates a hard row or bound by more than ``REFINE_TOL``
+    and the problem is infeasible by ``solvers.hard_feasible`` (the test every
+    back-end's "infeasible" comes from): then the status is ``infeasible``. A tight
+    point (a direct back-end on a well-scaled problem) costs no polish. Without the
+    refinement a point within ``FEASIBILITY_TOL`` of a row of norm 1e150 beside rows
+    of norm 1 can be 1e-6 from the optimum, and quadprog's point on a soft row with
+    q ≈ 4e7 and ρ ≈ 7e3 stops 7e-7 inside a bound that the optimum is on
+    (docs/reliability.md "Fuzzing").
 
     Parameters
     ----------
@@ -111,8 +116,9 @@ def finalize(
             message = message or f"returned point violates a bound by {out:.3g} (scaled)"
             return _fallback(problem, Status.FALLBACK, solver, solve_time, iterations, message)
         v = np.minimum(np.maximum(v, lo), hi)
+        near = _near_bound(lo, hi, v)
     else:
-        out = 0.0
+        out = near = 0.0
     residual = (p @ v - problem.q).tolist()
     q_list = problem.q.tolist()
     pp_list = problem.row_norms_sq.tolist()
@@ -122,6 +128,8 @@ def finalize(
     relaxed = False
     worst = 0.0
     loose = out  # the largest scaled violation of a hard row or bound
+    v_scale = 1.0 + max(abs(x) for x in v.tolist())
+    band = (REFINE_TOL * v_scale, KKT_ACTIVE_TOL * v_scale)
     for i, r in enumerate(residual):
         qi = q_list[i]
         tol = 1.0 + abs(qi)
@@ -151,6 +159,8 @@ def finalize(
                 continue
         if abs(r) <= ACTIVE_TOL * tol:
             active.append(i)
+        if 0.0 < r and pp_list[i] > P_NORM_EPS and band[0] < r <= band[1] * math.sqrt(pp_list[i]):
+            near = max(near, r / math.sqrt(pp_list[i]) / v_scale)
     if worst > 0.0:
         if not hard_feasible(problem):
             return _fallback(problem, Status.INFEASIBLE, solver, solve_time, iterations, message)
@@ -161,7 +171,7 @@ def finalize(
         why = f"returned point is not optimal: KKT residual {kkt:.3g} > {OPTIMALITY_TOL:g}"
         message = f"{message}; {why}" if message else why
         return _fallback(problem, Status.SOLVER_FAILED, solver, solve_time, iterations, message)
-    if refine and max(loose, kkt) > REFINE_TOL:
+    if refine and max(loose, kkt, near) > REFINE_TOL:
         exact = _polished(problem, w)
         polished = None
         if exact is not None:
@@ -204,6 +214,20 @@ def _feasible_quietly(problem: ICBFProblem) -> bool:
     neither warn nor raise, whatever ``np.errstate`` the caller set."""
     with np.errstate(all="ignore"):
         return bool(hard_feasible(problem))
+
+
+def _near_bound(lo: np.ndarray, hi: np.ndarray, v: np.ndarray) -> float:
+    """The largest scaled gap ``(v_j − lo_j)/(1 + |lo_j|)`` (or to ``hi_j``) of a bound that
+    ``v`` (inside the box) is near but not on: in ``(REFINE_TOL, KKT_ACTIVE_TOL]``, where the
+    KKT test may give the bound a multiplier although the point is off it; 0 if none."""
+    near = 0.0
+    for a, b, x in zip(lo.tolist(), hi.tolist(), v.tolist()):
+        for gap, bound in ((x - a, a), (b - x, b)):
+            if math.isfinite(bound):
+                scaled = gap / (1.0 + abs(bound))
+                if REFINE_TOL < scaled <= KKT_ACTIVE_TOL:
+                    near = max(near, scaled)
+    return near
 
 
 def _magnitude(row: np.ndarray, v: np.ndarray) -> float:

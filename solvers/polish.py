@@ -100,8 +100,11 @@ REFINE_ROUNDS = 4
 """Rounds of iterative refinement of the settled active set's solution."""
 
 REFINE_CONDITION = 1e4
-"""Condition number of the scaled active rows above which their solution is refined (below
-it the float64 solve is within about cond·ε ≈ 1e-12 of the exact one)."""
+"""The float64 solve of the active set is refined unless its error bound, ``cond(B)·ε·‖y‖∞``
+in y (``min √P`` times that in w), is at most ``REFINE_CONDITION·ε ≈ 2e-12`` of
+``1 + ‖v‖∞``: rows of condition above 1e4, or a solution whose slack dwarfs v (a soft row
+asking for q ≈ 4e7 makes ‖y‖∞ ~ 5e9 for a v of size 40, so the solve's rounding alone
+moves v by ~1e-6)."""
 
 _SPLIT = 134217729.0  # 2^27 + 1: Veltkamp's splitting constant for float64
 _SPLIT_LIMIT = 1e290  # |x| beyond which splitting x would overflow
@@ -131,6 +134,7 @@ def _refined(
     idx: np.ndarray,
     x: np.ndarray,
     lam: np.ndarray,
+    m: int,
 ) -> np.ndarray:
     """``x`` refined on the active set ``idx``: the KKT system's residuals computed
     exactly (then rounded), corrections by the same least-squares solves in float64.
@@ -149,6 +153,8 @@ def _refined(
     the exact solution; the solves' rounding only slows it. Of the iterates (the first
     is ``x``) the one with the smallest exact residual is returned, so an iteration that
     does not converge returns ``x`` or better; where a residual would overflow it stops.
+    ``x`` is returned as it is where the plain solve is already accurate
+    (``REFINE_CONDITION``; ``m`` is the number of v entries, first in ``x``).
     """
     if idx.size == 0:
         return x
@@ -157,8 +163,11 @@ def _refined(
     root = np.sqrt(d)
     bmat = unit[idx] / root
     singular = np.linalg.svd(bmat, compute_uv=False)
-    if singular[-1] > REFINE_CONDITION**-1 * singular[0]:
-        return x  # well conditioned: the float64 solve is already within cond·ε ≤ 1e-12
+    eps = float(np.finfo(float).eps)
+    y_size = float(np.abs(root * x).max(initial=0.0))
+    bound = singular[0] / singular[-1] * eps * y_size / float(root.min())
+    if bound <= REFINE_CONDITION * eps * (1.0 + float(np.abs(x[:m]).max(initial=0.0))):
+        return x  # the float64 solve is already within ~2e-12 of the exact v
     a_o, b_o = a_all[idx], b_all[idx]
     stacked_t = np.hstack([np.diag(d), a_o.T])  # g = [P | A_Aᵀ] (w, μ) + c
     w, mu = x.copy(), lam / norms[idx]
@@ -288,7 +297,7 @@ def polish(problem: ICBFProblem, w: np.ndarray) -> tuple[np.ndarray | None, str]
             continue
         with np.errstate(all="ignore"):
             try:
-                sharp = _refined(mats, (a, norms, a_all, b_all), idx, x, lam)
+                sharp = _refined(mats, (a, norms, a_all, b_all), idx, x, lam, problem.m)
             except (ArithmeticError, ValueError, np.linalg.LinAlgError):
                 sharp = x  # the refinement is an improvement or nothing, never a failure
             outside = a @ sharp - b

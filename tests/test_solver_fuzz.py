@@ -731,6 +731,44 @@ def test_refined_polish_reaches_the_exact_optimum_of_opposite_rows(rho: float) -
     assert claimed, "no back-end claimed an optimum"
 
 
+# Found by bench/fuzz_solvers.py: a soft row asking for q ≈ 4e7 with ρ ≈ 7e3 against a box
+# of size ~30. The optimum is the box corner along −p_1; quadprog's point stopped 7.1e-7
+# inside the bound v_3 ≤ 39.79 (1.8e-8 relative, over the 1e-8 bar), which the KKT test
+# counts as active, so nothing refined it; and the polish's plain solve, with the slack
+# ~4e7 in the same vector as v ~ 40, was itself off by ~2e-7 in v.
+CORNER = ICBFProblem(
+    p=[
+        [-2.3772380919083327, -0.34502161422154415, 0.2250383742622228],
+        [0.9853504205442697, -1.99427842428212, -0.9321688970651476],
+        [-0.6012968629191286, -0.6353461498427171, 1.6173976958691607],
+    ],
+    q=[37572012.198476225, -22062241.414723173, -17191446.427996267],
+    soft=[True, False, False],
+    v_lb=[-26.67680722405425, -28.06916756468983, -30.038508626835178],
+    v_ub=[32.38856266093456, 28.788240645671078, 39.78874036092213],
+    slack_weight=7073.628941037654,
+    slack_mode="penalty",
+)
+
+
+def test_a_point_near_a_bound_it_should_be_on_is_polished_onto_it() -> None:
+    from solvers._finalize import finalize
+    from solvers.study.exact import exact_optimum
+
+    corner = np.array([CORNER.v_lb[0], CORNER.v_lb[1], CORNER.v_ub[2]])
+    inside = corner - np.array([0.0, 0.0, 7.06466047e-07])  # quadprog's point
+    w = np.concatenate([inside, CORNER.minimal_slack(inside)[CORNER.soft]])
+    exact = exact_optimum(CORNER, [w])
+    assert exact is not None
+    np.testing.assert_array_equal(exact[:3], corner)  # the optimum is the corner, exactly
+    sol = finalize(CORNER, w, "test", 0.0)
+    assert sol.optimal and sol.status is solvers.Status.RELAXED, sol
+    np.testing.assert_array_equal(sol.v, corner)
+    unrefined = finalize(CORNER, w, "test", 0.0, refine=False)
+    assert unrefined.optimal  # the rule alone accepts the point 1.8e-8 off
+    assert float(np.abs(unrefined.v - corner).max()) / 40.0 > 1e-8
+
+
 def test_a_point_within_tolerance_of_an_infeasible_problem_is_called_infeasible() -> None:
     from solvers._finalize import finalize
 
