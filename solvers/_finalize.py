@@ -129,7 +129,7 @@ def finalize(
     worst = 0.0
     loose = out  # the largest scaled violation of a hard row or bound
     v_scale = 1.0 + max(abs(x) for x in v.tolist())
-    band = (REFINE_TOL * v_scale, KKT_ACTIVE_TOL * v_scale)
+    band = (REFINE_TOL * v_scale, KKT_ACTIVE_TOL * v_scale)  # distances in v
     for i, r in enumerate(residual):
         qi = q_list[i]
         tol = 1.0 + abs(qi)
@@ -159,8 +159,10 @@ def finalize(
                 continue
         if abs(r) <= ACTIVE_TOL * tol:
             active.append(i)
-        if 0.0 < r and pp_list[i] > P_NORM_EPS and band[0] < r <= band[1] * math.sqrt(pp_list[i]):
-            near = max(near, r / math.sqrt(pp_list[i]) / v_scale)
+        if 0.0 < r and pp_list[i] > P_NORM_EPS:
+            distance = r / math.sqrt(pp_list[i])  # from the row's hyperplane, in v
+            if band[0] < distance <= band[1]:
+                near = max(near, distance / v_scale)
     if worst > 0.0:
         if not hard_feasible(problem):
             return _fallback(problem, Status.INFEASIBLE, solver, solve_time, iterations, message)

@@ -769,6 +769,20 @@ def test_a_point_near_a_bound_it_should_be_on_is_polished_onto_it() -> None:
     assert float(np.abs(unrefined.v - corner).max()) / 40.0 > 1e-8
 
 
+@pytest.mark.parametrize("norm", [1e-3, 1.0, 1e3])
+def test_a_point_near_a_row_it_should_be_on_is_polished_onto_it(norm: float) -> None:
+    from solvers._finalize import finalize
+
+    # ‖v‖² s.t. norm·v_1 ≥ norm: the optimum is (1, 0), on the row; the point lies 3e-8
+    # inside it, a distance the KKT test counts as active (the residual is 3e-8·norm)
+    problem = ICBFProblem(p=[[norm, 0.0]], q=[norm])
+    inside = np.array([1.0 + 3e-8, 0.0])
+    assert finalize(problem, inside, "test", 0.0, refine=False).optimal
+    sol = finalize(problem, inside, "test", 0.0)
+    assert sol.optimal, sol
+    np.testing.assert_allclose(sol.v, [1.0, 0.0], rtol=0.0, atol=1e-15)
+
+
 def test_a_point_within_tolerance_of_an_infeasible_problem_is_called_infeasible() -> None:
     from solvers._finalize import finalize
 
