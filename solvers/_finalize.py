@@ -67,10 +67,11 @@ def finalize(
     ``REFINE_TOL`` (scaled), a KKT residual above it, or a row or bound that the KKT
     test may count as active (within ``KKT_ACTIVE_TOL``) although the point is farther
     than ``REFINE_TOL`` from it (the optimum may then lie on it, up to
-    ``KKT_ACTIVE_TOL`` away) — is refined by the active-set polish
-    (``solvers.polish``): the exact optimum of the active set the point suggests
-    replaces it when that optimum passes the same rule, and the point is kept as it
-    is otherwise, unless it violates a hard row or bound by more than ``REFINE_TOL``
+    ``KKT_ACTIVE_TOL`` away; off it beyond the residual's rounding error) — is refined
+    by the active-set polish (``solvers.polish``): the exact optimum of the active set
+    the point suggests replaces it when that optimum passes the same rule with a KKT
+    residual no larger than the point's (or ``REFINE_TOL``), and the point is kept as
+    it is otherwise, unless it violates a hard row or bound by more than ``REFINE_TOL``
     and the problem is infeasible by ``solvers.hard_feasible`` (the test every
     back-end's "infeasible" comes from): then the status is ``infeasible``. A tight
     point (a direct back-end on a well-scaled problem) costs no polish. Without the
@@ -160,9 +161,13 @@ def finalize(
         if abs(r) <= ACTIVE_TOL * tol:
             active.append(i)
         if 0.0 < r and pp_list[i] > P_NORM_EPS:
-            distance = r / math.sqrt(pp_list[i])  # from the row's hyperplane, in v
-            if band[0] < distance <= band[1]:
-                near = max(near, distance / v_scale)
+            norm = math.sqrt(pp_list[i])
+            if band[0] * norm < r <= band[1] * norm:
+                # off the row only beyond the residual's own rounding error: a row of norm
+                # 1e30 at v ~ 1e-7 has a float64 residual ~1e7 off the exact one
+                distance = (r - RESIDUAL_ROUNDING * _magnitude(p[i], v)) / norm
+                if distance > band[0]:
+                    near = max(near, distance / v_scale)
     if worst > 0.0:
         if not hard_feasible(problem):
             return _fallback(problem, Status.INFEASIBLE, solver, solve_time, iterations, message)
@@ -180,6 +185,8 @@ def finalize(
             polished = finalize(problem, exact, solver, solve_time, iterations, message, False)
             if not polished.optimal:
                 polished = None
+            elif stationarity_residual(problem, polished.v) > max(kkt, REFINE_TOL):
+                polished = None  # never trade a stationary point for a less stationary one
         if polished is not None:  # infeasible only when neither point holds the rows
             loose = min(loose, feasibility_violation(problem, polished.v))
         if loose > REFINE_TOL and not _feasible_quietly(problem):

@@ -783,6 +783,45 @@ def test_a_point_near_a_row_it_should_be_on_is_polished_onto_it(norm: float) -> 
     np.testing.assert_allclose(sol.v, [1.0, 0.0], rtol=0.0, atol=1e-15)
 
 
+# Found by bench/fuzz_solvers.py: a soft row of norm 1e30 beside a soft row of norm 2e-12
+# that sets v ~ 3e-7. The float64 residual of the 1e30 row is ~5e22, rounding error of
+# terms ~1e23, so the row looked 4.9e-8 away; polished onto it, v moved 2.8e-8 off the
+# exact optimum, which every exact back-end had returned.
+ROUNDED_ROW = ICBFProblem(
+    p=[
+        [-5.65375643732692e-13, 1.0922427877407087e-12,
+         1.7119286161185662e-12, -1.255197493320156e-12],
+        [1.1281069711398553, -0.025890326913061774, -0.19839372818155973, 1.1534412471798148],
+        [0.24131509997329806, 0.07030409108873618, 0.004895425968596645, 0.21189444956979178],
+        [5.3323828539755196e29, 6.050190996210485e29, 3.949257510389005e29, 6.330126079874125e29],
+    ],
+    q=[0.37755232890978724, -0.7789607776968598, -1.7700291139992734, -0.2086672109061963],
+    soft=[True, True, False, True],
+    v_lb=[-242238505690.78033, -75975981865.23674, -173048561072.19766, -np.inf],
+    v_ub=[346980251121.2717, 191319474943.4583, 45863472233.09757, 108120528949.9528],
+    slack_weight=597461.2756255879,
+    slack_mode="penalty",
+)  # fmt: skip
+
+
+def test_a_row_near_only_by_its_rounding_error_is_not_polished_onto() -> None:
+    from solvers._finalize import finalize
+    from solvers.fallback import null_rows_as_zero
+    from solvers.study.exact import exact_optimum
+
+    problem = null_rows_as_zero(ROUNDED_ROW)
+    ref = reference_solution(problem)
+    exact = exact_optimum(problem, [np.concatenate([ref.v, ref.slack[problem.soft]])])
+    assert exact is not None
+    sol = finalize(problem, exact, "test", 0.0)
+    assert sol.optimal, sol
+    np.testing.assert_array_equal(sol.v, exact[: problem.m])  # the optimum is kept as it is
+    for name in ("daqp_direct", "quadprog"):
+        answer = solve(ROUNDED_ROW, name)
+        assert answer.optimal, answer
+        assert float(np.abs(answer.v - exact[: problem.m]).max()) <= 1e-20, name
+
+
 def test_a_point_within_tolerance_of_an_infeasible_problem_is_called_infeasible() -> None:
     from solvers._finalize import finalize
 
