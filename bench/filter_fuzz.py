@@ -3,8 +3,9 @@
 The filter's promises (docs/design.md §2.1): it never returns a non-finite input,
 never raises anything but ``ProblemError`` on bad input, and never falls back
 silently. Each fuzzed call draws a case (a built-in system from
-``safefilter.systems.make_system``, the adaptive cruise control, or a small torch
-barrier on the vehicle; ``step`` under a tracking law or ``filter`` of a nominal;
+``safefilter.systems.make_system``, the adaptive cruise control, a small torch
+barrier on the vehicle, or the learned filter on random-weight networks of
+``learning.networks``; ``step`` under a tracking law or ``filter`` of a nominal;
 a solver and mode; guards or none) and arguments whose entries are replaced, at
 random, by one of ``SPECIAL_VALUES``; now and then an argument of the wrong
 length. A call is counted as
@@ -126,10 +127,39 @@ def _torch_case(rng: np.random.Generator) -> Case | None:
     return Case("torch-vehicle/step", filt, filt.step, _sampler(vehicle), 3, 2)
 
 
+def _learned_cases(rng: np.random.Generator) -> list[Case]:
+    """The learned filter (``learning.filter_from_modules``: F_θ, π_θ, h_θ of
+    ``learning.networks`` on the numpy adapters, the tracking law with ∂π_θ/∂x·F_θ, the
+    input-set, barrier and look-ahead guards) on the vehicle's dimensions, random weights,
+    in the closed form and the QP mode."""
+    try:
+        import torch
+
+        from learning.learned_filter import filter_from_modules
+        from learning.networks import BarrierNet, DynamicsNet, PolicyNet
+    except ImportError:
+        return []
+    vehicle = sf.Vehicle()
+    n, m = int(vehicle.state_dim), int(vehicle.input_dim)
+    torch.manual_seed(int(rng.integers(1 << 31)))
+    nets = (
+        DynamicsNet(n, m, hidden=(32, 32), activation="tanh", angle_indices=(2,)),
+        PolicyNet(n, m, hidden=(32, 32), angle_indices=(2,), saturation=0.45),
+        BarrierNet(n, m, hidden=(32, 32), angle_indices=(2,)),
+    )
+    cases = []
+    for mode in ("closed_form", "qp"):
+        guards = [sf.InputSetGuard(vehicle.input_set), sf.BarrierGuard(), sf.LookaheadGuard()]
+        filt = filter_from_modules(*nets, dt=0.1, gamma=1.0, mode=mode, guards=guards)
+        cases.append(Case(f"learned-vehicle/{mode}/step", filt, filt.step, _sampler(vehicle), n, m))
+    return cases
+
+
 def build_cases(seed: int = 0, torch_case: bool = True) -> list[Case]:
     """Every fuzzed filter: each built-in system and the ACC, under ``step`` and
     ``filter``, in the QP mode (default back-end; osqp_direct) and the closed form,
-    with and without guards; plus one torch barrier."""
+    with and without guards; plus one torch barrier and the learned filter on our
+    networks (``torch_case``)."""
     rng = np.random.default_rng(seed)
     solvers = [None] + (["osqp_direct"] if "osqp_direct" in available_solvers() else [])
     cases: list[Case] = []
@@ -164,6 +194,7 @@ def build_cases(seed: int = 0, torch_case: bool = True) -> list[Case]:
         extra = _torch_case(rng)
         if extra is not None:
             cases.append(extra)
+        cases.extend(_learned_cases(rng))
     return cases
 
 
@@ -245,7 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=50_000, help="fuzzed calls (default 50000)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--no-torch", action="store_true", help="skip the torch barrier case")
+    parser.add_argument(
+        "--no-torch", action="store_true", help="skip the torch barrier and the learned filter"
+    )
     parser.add_argument("--out", type=Path, default=Path("out/fuzz/filter.json"))
     args = parser.parse_args(argv)
     from solvers.study.measure import silenced_c_stdout
