@@ -96,8 +96,9 @@ def _equality_optimum(
     n = len(d)
     if not S:
         return [-c[i] / d[i] for i in range(n)], []
-    gram = [[sum(a[i][t] * a[j][t] / d[t] for t in range(n)) for j in S] for i in S]
-    rhs = [-b[i] - sum(a[i][t] * c[t] / d[t] for t in range(n)) for i in S]
+    zero = Fraction(0)
+    gram = [[sum((a[i][t] * a[j][t] / d[t] for t in range(n)), zero) for j in S] for i in S]
+    rhs = [-b[i] - sum((a[i][t] * c[t] / d[t] for t in range(n)), zero) for i in S]
     mu = _solve(gram, rhs)
     if mu is None:
         return None
