@@ -360,7 +360,7 @@ def test_tiny_barrier_training_reaches_95_percent_sign_accuracy():
     settings = TINY.data
     train = labelled_samples(
         vehicle,
-        4000,
+        8000,
         settings.__class__(
             **{**settings.__dict__, "near_obstacle_fraction": 0.2, "near_input_fraction": 0.2}
         ),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -28,7 +29,15 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 RAY = Path(sys.executable).with_name("ray")
-ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
+TOKEN = secrets.token_hex(32)
+"""The cluster's token: Ray 2.61 and newer start a cluster only with token authentication
+(``RAY_AUTH_TOKEN`` on every node and driver); older releases ignore the variable."""
+ENV = {
+    **os.environ,
+    "RAY_USAGE_STATS_ENABLED": "0",
+    "OMP_NUM_THREADS": "1",
+    "RAY_AUTH_TOKEN": TOKEN,
+}
 
 
 def _free_port() -> int:
@@ -63,11 +72,13 @@ def address():
         )
         _ray("start", f"--address={address}", "--node-ip-address", "127.0.0.1", "--num-cpus", "1")
         os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+        os.environ["RAY_AUTH_TOKEN"] = TOKEN
         ray.init(address=address, logging_level="WARNING")
         assert len([n for n in ray.nodes() if n["Alive"]]) == 2
         yield address
     finally:
         ray.shutdown()
+        os.environ.pop("RAY_AUTH_TOKEN", None)
         subprocess.run([str(RAY), "stop", "--force"], env=ENV, capture_output=True, timeout=120)
 
 
