@@ -28,6 +28,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +55,20 @@ def cpu_description() -> str:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     isa = " ".join(f for f in VECTOR_FLAGS if f in flags) or "none listed"
     return f"{model}, {cores} cores, vector ISA: {isa}"
+
+
+def sample_points(
+    system: Any, points: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The protocol's states and inputs: the system's initial-state sampler plus N(0, 0.05²)
+    noise, (points, n); u uniform in 0.6 × the input ball's bounding box, (points, m)."""
+    x0 = system.sample_initial_states(points, rng)
+    xs = x0 + 0.05 * rng.standard_normal(x0.shape)
+    radius = float(system.input_set.radius)
+    us = np.asarray(system.input_set.center) + 0.6 * radius * rng.uniform(
+        -1.0, 1.0, (points, system.input_dim)
+    )
+    return xs, us
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,12 +114,7 @@ def main(argv: list[str] | None = None) -> int:
                 ref, precision
             ).step
     rng = np.random.default_rng(args.seed)
-    x0 = system.sample_initial_states(args.points, rng)
-    xs = x0 + 0.05 * rng.standard_normal(x0.shape)
-    radius = float(system.input_set.radius)
-    us = np.asarray(system.input_set.center) + 0.6 * radius * rng.uniform(
-        -1.0, 1.0, (args.points, system.input_dim)
-    )
+    xs, us = sample_points(system, args.points, rng)
     for step in steps.values():  # warm-up
         step(xs[0], us[0])
     times = {k: 0.0 for k in steps}
@@ -126,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             flips[name] += res.guarded != base_res.guarded
             statuses[name] += res.status != base_res.status
     print(cpu_description())
+    radius = float(system.input_set.radius)
     print(f"{args.run}: {args.points} points, input radius {radius}, {guarded} numpy steps guarded")
     print(
         "| step | max abs du_next vs numpy | guard decisions differing | statuses differing "

@@ -33,6 +33,7 @@ from typing import Any
 import mpmath as mp
 import numpy as np
 import torch
+from compiled_step import sample_points  # bench/ is on sys.path when run as a script
 
 from learning.checkpoints import load_run
 from learning.export import c_compiler, compile_filter
@@ -149,12 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     generated = compile_filter(ref)
     rng = np.random.default_rng(args.seed)
-    x0 = system.sample_initial_states(args.points, rng)
-    xs = x0 + 0.05 * rng.standard_normal(x0.shape)
-    radius = float(system.input_set.radius)
-    us = np.asarray(system.input_set.center) + 0.6 * radius * rng.uniform(
-        -1.0, 1.0, (args.points, system.input_dim)
-    )
+    xs, us = sample_points(system, args.points, rng)  # compiled_step.py's states, same seed
     gaps, results = np.empty(args.points), []
     for i, (x, u) in enumerate(zip(xs, us)):
         ref.reset()
