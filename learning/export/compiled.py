@@ -56,7 +56,7 @@ __all__ = [
 BATCH_CHUNK = 512
 """Columns of one ``icbf_step_batch`` call."""
 
-CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared")
+CFLAGS = ("-O3", "-march=native", "-fno-trapping-math", "-fPIC", "-shared")
 """Flags of the run-time build (this machine only: ``-march=native``). No fast-math: the
 step's finiteness tests need IEEE NaN and inf."""
 

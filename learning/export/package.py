@@ -34,7 +34,7 @@ EXAMPLE_STATES = 5
 """States the example program steps through."""
 
 _MAKEFILE = """CC ?= cc
-CFLAGS ?= -O2
+CFLAGS ?= -O2 -fno-trapping-math
 
 example: example.c {name}.c {name}.h
 \t$(CC) $(CFLAGS) -o example example.c {name}.c -lm
