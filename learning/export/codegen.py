@@ -30,9 +30,11 @@ libm. ``real="float"`` makes every quantity a float32 (``casadi_real``).
   raised to the 8th power), ``a`` clamped to 10 (tanh 10 rounds to 1 in float),
   ``tanh x = x`` for |x| < 2⁻¹² (the cubic term is below half an ulp there), the sign
   copied, NaN passed through. Its float result is within 1 ulp of libm's double tanh
-  rounded to float on every float in [0, 12) (``tests/test_export.py``); built with
-  ``-fno-trapping-math`` (``learning.export.compiled.CFLAGS``) a loop of it vectorizes,
-  about 3 ns an element. libm's own vector tanh is declared only under ``-ffast-math``,
+  rounded to float on every float in [0, 12) (``tests/test_export.py``). It is
+  inlined (``always_inline`` under GCC and Clang: at twelve call sites the compiler
+  would otherwise call it, element by element), and built with ``-fno-trapping-math``
+  (``learning.export.compiled.CFLAGS``) a loop of it vectorizes, about 3 ns an
+  element. libm's own vector tanh is declared only under ``-ffast-math``,
   which would change the step's NaN and ±inf results.
 
 The speed of the generated step, measured: docs/deployment.md.
@@ -121,7 +123,12 @@ _FMIN = """casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 }
 """
 
-FLOAT_TANH = """static casadi_real casadi_tanh_float(casadi_real x) {
+FLOAT_TANH = """#if defined(__GNUC__)
+#define CASADI_TANH_INLINE __attribute__((always_inline)) inline
+#else
+#define CASADI_TANH_INLINE inline
+#endif
+static CASADI_TANH_INLINE casadi_real casadi_tanh_float(casadi_real x) {
   double a = fabs((double) x), z, y, e;
   z = (a < 10.0 ? a : 10.0) * 0.25;
   y = ((((((((((((((((1.0/20922789888000.0 * z + 1.0/1307674368000.0) * z
