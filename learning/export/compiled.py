@@ -58,7 +58,10 @@ BATCH_CHUNK = 512
 
 CFLAGS = ("-O3", "-march=native", "-fno-trapping-math", "-fPIC", "-shared")
 """Flags of the run-time build (this machine only: ``-march=native``). No fast-math: the
-step's finiteness tests need IEEE NaN and inf."""
+step's finiteness tests need IEEE NaN and inf. ``-fno-trapping-math`` lets the compiler
+evaluate both sides of a select, so that the float build's tanh loops vectorize
+(``learning.export.codegen``); it changes no value, only which floating-point exception
+flags may be raised."""
 
 
 _DOMAIN = float(getattr(filter_module, "DOMAIN_LIMIT", np.inf))
