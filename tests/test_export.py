@@ -363,27 +363,28 @@ def test_generated_fmax_fmin_keep_ieee_semantics(tmp_path: Path) -> None:
     np.testing.assert_array_equal(out_min, np.fmin(xs, ys))
 
 
-def _product_library(tmp_path: Path, real: str, sizes: list[tuple[int, int, int]]) -> Any:
-    """A shared library of W (r, c) · A (c, k) for each size, from CasADi's generated C
-    with its helpers rewritten (``contiguous_products``), built as the compiled step is
-    (``learning.export.compiled.CFLAGS``)."""
-    import ctypes
-
+def _rewritten(tmp_path: Path, stem: str, real: str, functions: list[Any]) -> str:
+    """CasADi's generated C of ``functions`` as ``casadi_real`` ``real``, with its helpers
+    rewritten as the compiled step's are (``contiguous_products``)."""
     import casadi as ca
 
     from learning.export.codegen import contiguous_products
+
+    gen = ca.CodeGenerator(f"{stem}.c", {"casadi_real": real})
+    for function in functions:
+        gen.add(function)
+    gen.generate(str(tmp_path) + "/")
+    return contiguous_products((tmp_path / f"{stem}.c").read_text())
+
+
+def _load(tmp_path: Path, stem: str, source: str) -> Any:
+    """``source`` built as the compiled step is (``learning.export.compiled.CFLAGS``)."""
+    import ctypes
+
     from learning.export.compiled import CFLAGS
 
-    gen = ca.CodeGenerator(f"mt_{real}.c", {"casadi_real": real})
-    for r, c, k in sizes:
-        W, A = ca.MX.sym("W", r, c), ca.MX.sym("A", c, k)
-        gen.add(ca.Function(f"mt_{r}_{c}_{k}", [W, A], [ca.mtimes(W, A)]))
-    gen.generate(str(tmp_path) + "/")
-    path = tmp_path / f"mt_{real}.c"
-    source = contiguous_products(path.read_text())
-    assert "CASADI_MTIMES_BLOCK" in source and "casadi_mtimes_dense(" in source
+    path, lib = tmp_path / f"{stem}.c", tmp_path / f"{stem}.so"
     path.write_text(source)
-    lib = tmp_path / f"mt_{real}.so"
     subprocess.run([c_compiler(), *CFLAGS, str(path), "-o", str(lib), "-lm"], check=True)
     return ctypes.CDLL(str(lib))
 
@@ -395,28 +396,28 @@ def test_rewritten_matrix_product_is_the_product(tmp_path: Path, real: str) -> N
     for the rest) against the exact product, within the error bound of a float sum of
     c terms, c·ε·|W||A|, on row counts below, at and around the block (64 doubles,
     128 floats) and on several columns: a wrong index or a dropped row breaks it by O(1)."""
-    import ctypes
+    import casadi as ca
+
+    from learning.export.compiled import _Kernel
 
     sizes = [(1, 6, 1), (3, 128, 1), (63, 7, 1), (64, 128, 1), (65, 9, 2), (127, 128, 1),
              (128, 128, 1), (129, 33, 3), (300, 64, 2)]  # fmt: skip
-    double = real == "double"
-    ctype, dtype = (ctypes.c_double, np.float64) if double else (ctypes.c_float, np.float32)
-    lib = _product_library(tmp_path, real, sizes)
+    precision, dtype = ("float64", np.float64) if real == "double" else ("float32", np.float32)
+    products = []
+    for r, c, k in sizes:
+        W, A = ca.MX.sym("W", r, c), ca.MX.sym("A", c, k)
+        products.append(ca.Function(f"mt_{r}_{c}_{k}", [W, A], [ca.mtimes(W, A)]))
+    source = _rewritten(tmp_path, f"mt_{real}", real, products)
+    assert "CASADI_MTIMES_BLOCK" in source and "casadi_mtimes_dense(" in source
+    lib = _load(tmp_path, f"mt_{real}", source)
     rng = np.random.default_rng(0)
-    ptr = ctypes.POINTER(ctype)
     for r, c, k in sizes:
         W = rng.standard_normal((r, c)).astype(dtype)
         A = rng.standard_normal((c, k)).astype(dtype)
-        w_col, a_col = np.asfortranarray(W), np.asfortranarray(A)  # CasADi is column-major
-        z = np.full((r, k), np.nan, dtype=dtype, order="F")
-        name = f"mt_{r}_{c}_{k}"
-        counts = [ctypes.c_longlong() for _ in range(4)]  # arg, res, iw, w
-        getattr(lib, f"{name}_work")(*[ctypes.byref(n) for n in counts])
-        n_arg, n_res, n_iw, n_w = (max(int(n.value), 2) for n in counts)
-        args = (ptr * n_arg)(w_col.ctypes.data_as(ptr), a_col.ctypes.data_as(ptr))
-        res = (ptr * n_res)(z.ctypes.data_as(ptr))
-        iw, work = (ctypes.c_longlong * n_iw)(), (ctype * n_w)()
-        assert getattr(lib, name)(args, res, iw, work, 0) == 0
+        z = np.full((r, k), np.nan, dtype=dtype, order="F")  # CasADi is column-major
+        _Kernel(lib, f"mt_{r}_{c}_{k}", precision)(
+            [np.asfortranarray(W), np.asfortranarray(A)], [z]
+        )
         exact = W.astype(np.float64) @ A.astype(np.float64)
         bound = c * np.finfo(dtype).eps * (np.abs(W).astype(np.float64) @ np.abs(A))
         assert np.all(np.abs(z - exact) <= bound), f"{real}: {r}x{c} · {c}x{k}"
@@ -429,33 +430,19 @@ def test_float_tanh_is_within_one_ulp_of_libm(tmp_path: Path) -> None:
     float of [0, 12) and their negatives (3e7 values, across the small-argument cut at
     2⁻¹² and the clamp at 10); NaN stays NaN, ±inf gives ±1, −0 and subnormals keep
     their value; and the double build keeps libm's tanh."""
-    import ctypes
-
     import casadi as ca
 
-    from learning.export.codegen import contiguous_products
-    from learning.export.compiled import CFLAGS
+    from learning.export.compiled import _Kernel
 
     size = 1 << 16
     z = ca.MX.sym("z", size)
-    sources = {}
-    for real in ("float", "double"):
-        gen = ca.CodeGenerator(f"tanh_{real}.c", {"casadi_real": real})
-        gen.add(ca.Function("th", [z], [ca.tanh(z)]))
-        gen.generate(str(tmp_path) + "/")
-        sources[real] = contiguous_products((tmp_path / f"tanh_{real}.c").read_text())
+    th = ca.Function("th", [z], [ca.tanh(z)])
+    sources = {
+        real: _rewritten(tmp_path, f"tanh_{real}", real, [th]) for real in ("float", "double")
+    }
     assert "casadi_tanh_float(" in sources["float"] and " tanh(" not in sources["float"]
     assert "casadi_tanh_float" not in sources["double"] and "tanh(" in sources["double"]
-    path = tmp_path / "tanh_float.c"
-    path.write_text(sources["float"])
-    lib = tmp_path / "tanh_float.so"
-    subprocess.run([c_compiler(), *CFLAGS, str(path), "-o", str(lib), "-lm"], check=True)
-    so = ctypes.CDLL(str(lib))
-    ptr = ctypes.POINTER(ctypes.c_float)
-    counts = [ctypes.c_longlong() for _ in range(4)]
-    so.th_work(*[ctypes.byref(n) for n in counts])
-    n_arg, n_res, n_iw, n_w = (max(int(n.value), 1) for n in counts)
-    iw, work = (ctypes.c_longlong * n_iw)(), (ctypes.c_float * n_w)()
+    kernel = _Kernel(_load(tmp_path, "tanh_float", sources["float"]), "th", "float32")
 
     def tanh_c(x: np.ndarray) -> np.ndarray:
         out = np.empty_like(x)
@@ -463,9 +450,7 @@ def test_float_tanh_is_within_one_ulp_of_libm(tmp_path: Path) -> None:
             chunk = np.zeros(size, dtype=np.float32)
             chunk[: x.size - lo] = x[lo : lo + size]
             res = np.empty(size, dtype=np.float32)
-            args = (ptr * n_arg)(chunk.ctypes.data_as(ptr))
-            outs = (ptr * n_res)(res.ctypes.data_as(ptr))
-            assert so.th(args, outs, iw, work, 0) == 0
+            kernel([chunk], [res])
             out[lo : lo + size] = res[: x.size - lo]
         return out
 

@@ -57,6 +57,7 @@ def address():
         pytest.skip(f"no ray command beside {sys.executable}")
     port = _free_port()
     address = f"127.0.0.1:{port}"
+    saved_token = os.environ.get("RAY_AUTH_TOKEN")  # the driver's token, restored after
     try:
         _ray(
             "start",
@@ -78,7 +79,10 @@ def address():
         yield address
     finally:
         ray.shutdown()
-        os.environ.pop("RAY_AUTH_TOKEN", None)
+        if saved_token is None:
+            os.environ.pop("RAY_AUTH_TOKEN", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN"] = saved_token
         subprocess.run([str(RAY), "stop", "--force"], env=ENV, capture_output=True, timeout=120)
 
 
