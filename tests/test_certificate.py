@@ -197,6 +197,15 @@ def test_bad_arguments_are_named(kwargs, match) -> None:
         certify_icbf(disc_h, integrator, damping, x_box, u_box, settings=_settings(), **args)
 
 
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"order": "depth"}, "order"), ({"back_substitution": -1}, "back_substitution")],
+)
+def test_bad_settings_are_named(kwargs, match) -> None:
+    with pytest.raises(ProblemError, match=match):
+        CertifySettings(**kwargs)
+
+
 def test_status_at_finds_the_cell_of_each_point() -> None:
     cert = _disc(
         v_max=1.0,
@@ -229,6 +238,30 @@ def test_cells_and_statuses_are_the_same_on_local_workers() -> None:
     a = serial.counterexamples[np.lexsort(serial.counterexamples.T)]
     b = local.counterexamples[np.lexsort(local.counterexamples.T)]
     np.testing.assert_array_equal(a, b)
+
+
+def test_gap_and_volume_orders_end_at_the_same_cells() -> None:
+    """The order only decides which cells a budget reaches: with the budget deciding
+    everything, closest-to-a-proof first and largest first give one certificate."""
+    kw = dict(gamma=GAMMA, v_max=0.2, budget_s=120)
+    gap = _disc(settings=_settings(max_splits=8, batch=32, order="gap"), **kw)
+    vol = _disc(settings=_settings(max_splits=8, batch=32, order="volume"), **kw)
+    assert not gap.out_of_budget and not vol.out_of_budget
+
+    def key(c: Certificate) -> list:
+        return sorted(zip(map(tuple, c.cells.reshape(len(c.cells), -1).tolist()), c.status))
+
+    assert key(gap) == key(vol)
+
+
+def test_gap_order_certifies_more_within_a_cell_budget() -> None:
+    """On the disc with v_max = 0.2, the same small cell budget proves more volume when the
+    cells closest to a proof are split first than when the largest are."""
+    kw = dict(gamma=GAMMA, v_max=0.2, budget_s=120)
+    gap = _disc(settings=_settings(initial_cells=16, batch=8, max_cells=120, order="gap"), **kw)
+    vol = _disc(settings=_settings(initial_cells=16, batch=8, max_cells=120, order="volume"), **kw)
+    assert gap.out_of_budget and vol.out_of_budget
+    assert gap.certified_fraction > vol.certified_fraction
 
 
 def test_certified_region_agrees_with_status_at_and_survives_the_json(

@@ -37,6 +37,7 @@ import torch
 from solvers.exceptions import ProblemError
 
 from .bounds import bound_icbf, float64_copy
+from .bounds.backsub import MAX_DEPTH
 from .certificate import STATUS_NAMES, Certificate
 from .model_source import loaded_models, model_source
 
@@ -55,7 +56,10 @@ class CertifySettings:
         About this many cells in the first grid (resolution ⌊initial_cells^(1/d)⌋ ≥ 1
         per dimension).
     batch : int
-        Cells bounded together (memory ≈ batch · width · d · 8 bytes per tensor).
+        Cells bounded together, one round of the branch-and-bound (memory ≈ batch · width ·
+        d · 8 bytes per tensor). With ``order="gap"`` each round refines one level
+        deeper, so a smaller batch reaches smaller cells within a budget, at some cost in
+        cells bounded a second (docs/findings.md, "Certificates of the learned barriers").
     max_splits : int
         The floor: a cell halved this many times is not split further.
     max_cells : int
@@ -70,10 +74,21 @@ class CertifySettings:
     device : str, optional
         Where the boxes are bounded: ``"cpu"``, ``"cuda"``; None: CUDA when torch sees
         a GPU, else the CPU. Torch modules are copied there in float64.
+    order : {"gap", "volume"}
+        Which undecided cells are split first: ``"gap"``, those whose bound came closest
+        to proving the condition (the smallest ``max q_ε − v_max min ‖p‖`` of their
+        parent), so a budget that cannot decide every cell refines where proofs are
+        near; ``"volume"``, the largest (breadth first). Both end at the same cells when
+        the budget decides everything.
+    back_substitution : int
+        Layers each network layer's output is back-substituted through for its affine
+        bounds (``verification.bounds.backsub``, CROWN); 0: forward affine bounds only,
+        cheaper a cell (3–9 ms against 12–13 ms on the vehicle run's networks) and
+        looser on deep networks.
     """
 
     initial_cells: int = 4096
-    batch: int = 2048
+    batch: int = 256
     max_splits: int = 30
     max_cells: int = 2_000_000
     falsify_points: int = 1
@@ -81,6 +96,8 @@ class CertifySettings:
     progress: bool = True
     names: tuple[str, ...] | None = None
     device: str | None = None
+    order: str = "gap"
+    back_substitution: int = MAX_DEPTH
 
     def __post_init__(self) -> None:
         for name in ("initial_cells", "batch", "max_cells"):
@@ -88,6 +105,12 @@ class CertifySettings:
                 raise ProblemError(f"{name} must be a positive int, got {getattr(self, name)!r}")
         if int(self.max_splits) < 0 or int(self.falsify_points) < 0:
             raise ProblemError("max_splits and falsify_points must be nonnegative ints")
+        if self.order not in ("gap", "volume"):
+            raise ProblemError(f'order must be "gap" or "volume", got {self.order!r}')
+        if int(self.back_substitution) < 0:
+            raise ProblemError(
+                f"back_substitution must be a nonnegative int, got {self.back_substitution!r}"
+            )
 
 
 def _box(name: str, box: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -135,12 +158,14 @@ class CellRule:
     v_max: float
     model_error: float
     falsify_points: int
+    back_substitution: int = MAX_DEPTH
 
 
 def classify_cells(
     models: Any, cells: torch.Tensor, rule: CellRule, seed: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Status codes (N,) of cells (N, 2, d) and the counterexamples found (K, d).
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Status codes (N,) of cells (N, 2, d), the counterexamples found (K, d) and each
+    cell's gap ``max q_ε − v_max · min ‖p‖`` (N,; ≤ 0 where certified, units of h / s).
 
     ``models`` is ``(h, F, phi)`` in float64; each undecided cell is tested at its
     centre and at ``rule.falsify_points`` points of ``cell_offsets``.
@@ -148,7 +173,7 @@ def classify_cells(
     h64, F64, phi64 = models
     n, d = rule.n, cells.shape[-1]
     dev = cells.device
-    b = bound_icbf(h64, F64, phi64, cells, n, rule.gamma, rule.model_error)
+    b = bound_icbf(h64, F64, phi64, cells, n, rule.gamma, rule.model_error, rule.back_substitution)
     status = torch.full((len(cells),), UNDECIDED, dtype=torch.long, device=dev)
     outside = b.h[1] < 0
     proven = (b.q[1] <= rule.v_max * b.p_norm_min) & ~outside
@@ -173,7 +198,8 @@ def classify_cells(
             idx = torch.nonzero(hit)[:, 0]
             found = zz[first[idx], idx]
             status[torch.nonzero(open_)[:, 0][idx]] = FALSIFIED
-    return status, found
+    gap = torch.nan_to_num(b.q[1] - rule.v_max * b.p_norm_min, nan=math.inf)
+    return status, found, gap
 
 
 def cell_offsets(cells: torch.Tensor, k: int, seed: int) -> torch.Tensor:
@@ -202,11 +228,11 @@ class CellTask:
     seed: int
 
 
-def classify_task(task: CellTask) -> tuple[np.ndarray, np.ndarray]:
+def classify_task(task: CellTask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``classify_cells`` in a worker (the models rebuilt once per process)."""
     h, F, phi, _ = loaded_models(task.source, float64_copy)
-    status, found = classify_cells((h, F, phi), torch.tensor(task.cells), task.rule, task.seed)
-    return status.numpy(), found.numpy()
+    status, found, gap = classify_cells((h, F, phi), torch.tensor(task.cells), task.rule, task.seed)
+    return status.numpy(), found.numpy(), gap.numpy()
 
 
 def _classify_on(
@@ -216,16 +242,17 @@ def _classify_on(
     rule: CellRule,
     seed: int,
     dev: torch.device,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Split a round's cells into batches, classify them on the executor, in order."""
     parts = torch.split(cells.cpu(), max(1, math.ceil(len(cells) / runner.workers)))
     tasks = [CellTask(recipe, p.numpy(), rule, seed) for p in parts]
-    got: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    got: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     for k, out in runner.map_unordered(classify_task, tasks):
         got[k] = out
-    status = torch.cat([torch.as_tensor(got[k][0]) for k in range(len(tasks))]).to(dev)
-    found = torch.cat([torch.as_tensor(got[k][1]) for k in range(len(tasks))]).to(dev)
-    return status, found
+    status, found, gap = (
+        torch.cat([torch.as_tensor(got[k][i]) for k in range(len(tasks))]).to(dev) for i in range(3)
+    )
+    return status, found, gap
 
 
 def _on(fn: Any, device: torch.device) -> Any:
@@ -304,7 +331,9 @@ def certify_icbf(
     if s.names is not None and len(s.names) != d:
         raise ProblemError(f"settings.names must have n + m = {d} labels, got {len(s.names)}")
     dev = torch.device(s.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    rule = CellRule(n, gamma, float(v_max), float(model_error), int(s.falsify_points))
+    rule = CellRule(
+        n, gamma, float(v_max), float(model_error), int(s.falsify_points), int(s.back_substitution)
+    )
     span = torch.as_tensor(hi - lo, dtype=torch.float64, device=dev)
     t0 = time.perf_counter()
     runner, recipe, models = None, None, None
@@ -322,6 +351,8 @@ def certify_icbf(
     cex: list[torch.Tensor] = []
     frontier = _grid(lo, hi, s.initial_cells).to(dev)
     depth = torch.zeros(len(frontier), dtype=torch.long, device=dev)
+    # a cell's priority: its parent's gap (−∞ for the grid, bounded first)
+    priority = torch.full((len(frontier),), -math.inf, dtype=torch.float64, device=dev)
     bounded = 0
     out_of_budget = False
     bar = None
@@ -344,17 +375,19 @@ def certify_icbf(
             if time.perf_counter() - t0 > budget_s or bounded >= s.max_cells:
                 out_of_budget = True
                 break
-            order = torch.argsort(volume(frontier), descending=True)
-            frontier, depth = frontier[order], depth[order]
+            order = torch.argsort(volume(frontier), descending=True, stable=True)
+            if s.order == "gap":
+                order = order[torch.argsort(priority[order], stable=True)]
+            frontier, depth, priority = frontier[order], depth[order], priority[order]
             per_round = s.batch * (1 if runner is None else max(1, runner.workers))
             take = min(per_round, len(frontier), s.max_cells - bounded)
             cells, cdepth = frontier[:take], depth[:take]
-            frontier, depth = frontier[take:], depth[take:]
+            frontier, depth, priority = frontier[take:], depth[take:], priority[take:]
             bounded += take
             if runner is None:
-                status, found = classify_cells(models, cells, rule, int(s.seed))
+                status, found, gap = classify_cells(models, cells, rule, int(s.seed))
             else:
-                status, found = _classify_on(runner, recipe, cells, rule, int(s.seed), dev)
+                status, found, gap = _classify_on(runner, recipe, cells, rule, int(s.seed), dev)
             if len(found):
                 cex.append(found)
             open_ = status == UNDECIDED
@@ -377,6 +410,7 @@ def certify_icbf(
                 right[rows, 0, dim] = mid
                 frontier = torch.cat([frontier, left, right])
                 depth = torch.cat([depth, sd + 1, sd + 1])
+                priority = torch.cat([priority, gap[split], gap[split]])
         if bar is not None:
             bar.close()
     finally:

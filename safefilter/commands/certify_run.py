@@ -62,6 +62,8 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
         eps, source = _model_error(args, run)
         settings = CertifySettings(
             max_cells=args.max_cells,
+            back_substitution=args.back_substitution,
+            order=args.order,
             seed=args.seed,
             progress=not args.no_progress,
             names=axis_labels(system, len(xb.lo), len(ub.lo)),

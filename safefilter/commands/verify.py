@@ -116,6 +116,20 @@ def build_parser() -> argparse.ArgumentParser:
         "(the old one is kept as models/barrier_before_refinement.*)",
     )
     c.add_argument("--max-cells", type=int, default=2_000_000, help="cells bounded at most")
+    c.add_argument(
+        "--back-substitution",
+        type=int,
+        default=16,
+        metavar="LAYERS",
+        help="layers each network layer's bounds are back-substituted through (CROWN; 0: "
+        "forward linear bounds only, cheaper a cell, looser)",
+    )
+    c.add_argument(
+        "--order",
+        choices=("gap", "volume"),
+        default="gap",
+        help="split first the cells closest to a proof (gap) or the largest (volume)",
+    )
     p.add_argument(
         "--lipschitz-pairs",
         type=int,

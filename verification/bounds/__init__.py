@@ -1,9 +1,11 @@
-"""Sound bounds of torch code over boxes: interval values and Jacobians (``Jet``).
+"""Sound bounds of torch code over boxes: interval values and Jacobians (``Jet``),
+tightened by affine bounds carried forward (``affine``) and back-substituted through
+the layers of networks (``backsub``, CROWN).
 
-``bound_icbf(h, F, phi, boxes, n, gamma, model_error)`` encloses h, ∂h/∂x, ∂h/∂u,
-F, φ, γ(h) and q over each box of X × U; ``Jet`` runs any torch code built from
-the supported operations (``rules``) on boxes. docs/design.md §7.2 states the
-method and its guarantees.
+``bound_icbf(h, F, phi, boxes, n, gamma, model_error, back_substitution)`` encloses h,
+∂h/∂x, ∂h/∂u, F, φ, γ(h) and q over each box of X × U; ``Jet`` runs any torch code
+built from the supported operations (``rules``) on boxes. docs/design.md §7.2 states
+the method and its guarantees.
 """
 
 from __future__ import annotations

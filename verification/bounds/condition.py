@@ -9,7 +9,9 @@ enclosures, valid at every point of B, of::
 (q_ε is the worst case of ``−a·(F + δ) − …`` over ‖δ‖₂ ≤ ε). Values come from
 interval propagation (``Jet``), where every operation's result is also tightened
 by the mean-value form ``y(B) ⊂ [y(c)] + [J](B)·(B − c)``, c the box centre, with
-``[y(c)]`` enclosed alongside. So the bounds hold for the real-valued functions the
+``[y(c)]`` enclosed alongside, and by affine bounds in (x, u) carried forward and
+back-substituted through the layers of the networks (``verification.bounds.affine``,
+``verification.bounds.backsub``). So the bounds hold for the real-valued functions the
 torch code defines (weights taken exactly, float64 interval arithmetic rounded
 outward), not for one rounding of them. ``CellBounds`` also carries ``min ‖p‖₂``
 and ``max ‖a‖₂`` over the enclosures.
@@ -27,6 +29,7 @@ import torch
 from solvers.exceptions import ProblemError
 
 from . import intervals as iv
+from .backsub import MAX_DEPTH, depth
 from .jet import Jet, UnsupportedOperation
 from .rules import register_rules
 
@@ -125,6 +128,7 @@ def bound_icbf(
     n: int,
     gamma: Any = 1.0,
     model_error: float = 0.0,
+    back_substitution: int = MAX_DEPTH,
 ) -> CellBounds:
     """Enclosures of h, ∂h/∂x, p, F, φ, γ(h), q over the boxes.
 
@@ -141,6 +145,9 @@ def bound_icbf(
         The class-K function γ.
     model_error : float
         ε ≥ 0 (state units / s): the certificate covers every dynamics within ε of F.
+    back_substitution : int
+        Links (layers) each Linear layer's output is back-substituted through
+        (``verification.bounds.backsub``); 0 keeps the forward affine bounds only.
     """
     register_rules()
     boxes = boxes.to(torch.float64)
@@ -152,7 +159,7 @@ def bound_icbf(
     Jet.with_radius([x, u], d)
     # Every operation's result is already intersected with its mean-value form at the
     # box centres (verification.bounds.jet.apply_rule), the outputs' included.
-    with torch.no_grad():
+    with torch.no_grad(), depth(back_substitution), iv.flush_subnormals():
         hj = _scalar(h(x, u), n_boxes, "h(x, u)")
         Fj = _rows(F(x, u), n_boxes, n, "F(x, u)")
         phij = _rows(phi(x, u), n_boxes, m, "phi(x, u)")

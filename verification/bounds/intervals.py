@@ -20,11 +20,16 @@ arithmetic with the first-order bounds (``verification.bounds.jet``) built on it
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 
 __all__ = [
     "REL",
+    "SUBNORMAL_WEIGHT_LIMIT",
     "TINY",
+    "flush_subnormals",
     "UNIT_ROUNDOFF",
     "gamma_k",
     "hull",
@@ -44,6 +49,29 @@ REL = 64 * UNIT_ROUNDOFF
 
 TINY = 1e-300
 """Absolute outward widening (covers underflow to zero and subnormal results)."""
+
+SUBNORMAL_WEIGHT_LIMIT = 1e7
+"""``flush_subnormals`` is sound while every sum's absolute weights (Σ|w| of a Linear
+row, of a Jacobian product) stay below this: the flushes then move a result by less
+than ``SUBNORMAL_WEIGHT_LIMIT · 2⁻¹⁰²² ≈ 2.2e-301 < TINY``."""
+
+
+@contextmanager
+def flush_subnormals() -> Iterator[None]:
+    """Within the block, the CPU flushes subnormal operands and results to zero.
+
+    Bounds of wide boxes produce subnormals (a sigmoid derivative of −720, a product of
+    two TINY widenings), and each costs the x86 CPU a microcode assist: a batch of
+    boxes of a softplus barrier ran 80× slower. A flush moves an operand or result by
+    less than 2⁻¹⁰²² ≈ 2.2e-308, which the TINY widening of each result covers (see
+    ``SUBNORMAL_WEIGHT_LIMIT``). The mode is switched off again on leaving (torch has
+    no getter for it; off is its default)."""
+    supported = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if supported:
+            torch.set_flush_denormal(False)
 
 
 def gamma_k(k: int) -> float:

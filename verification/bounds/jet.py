@@ -17,6 +17,12 @@ gradient at the kink), so the Jacobian bound of a piecewise-linear network
 holds at every point, kinks included, and the mean-value form
 ``y(B) ⊂ y(c) + [J](B)·(B − c)`` is valid for it (Clarke's mean-value theorem).
 
+A Jet over boxes with centres and radii also carries affine lower and upper bounds in
+the base variables (``forms``, ``verification.bounds.affine``) and, for the result of a
+Linear layer or an activation, how it came from its argument (``link``, for the
+back-substitution of ``verification.bounds.backsub``); ``apply_rule`` intersects each
+result's interval with its mean-value form and with its affine bounds.
+
 Every rule rounds outward (``verification.bounds.intervals``). An operation
 without a rule raises ``UnsupportedOperation`` naming it: nothing is bounded by
 guesswork. Constants (a module's weights and buffers) are converted to float64,
@@ -32,7 +38,9 @@ import torch
 
 from solvers.exceptions import ProblemError
 
+from . import affine
 from . import intervals as iv
+from .affine import Affine
 
 __all__ = ["Decision", "Jet", "UnsupportedOperation", "RULES"]
 
@@ -73,7 +81,7 @@ class Jet:
     jlo, jhi : float64 tensors, shape (N, ..., d), or None (the Jacobian is not tracked)
     """
 
-    __slots__ = ("lo", "hi", "jlo", "jhi", "centre", "rad")
+    __slots__ = ("lo", "hi", "jlo", "jhi", "centre", "rad", "forms", "link")
 
     def __init__(
         self,
@@ -87,6 +95,10 @@ class Jet:
         # (N, d): with them every operation's result is also bounded by the mean-value form.
         self.centre: Jet | None = None
         self.rad: torch.Tensor | None = None
+        # Affine lower and upper bounds in the base variables (verification.bounds.affine)
+        self.forms: Affine | None = None
+        # How the value came from one other (verification.bounds.backsub), or None
+        self.link: Any = None
 
     # -- construction -------------------------------------------------------------
     @staticmethod
@@ -106,6 +118,7 @@ class Jet:
         out = Jet(lo, hi, jac, jac)
         c = (lo + hi) / 2
         out.centre = Jet(c, c)
+        out.forms = affine.variables(c, offset, d)
         rad = torch.zeros(n, d, dtype=torch.float64, device=lo.device)
         rad[:, offset : offset + k] = torch.maximum(hi - c, c - lo)
         out.rad = rad
@@ -303,7 +316,8 @@ def apply_rule(rule: Callable[..., Any], args: tuple, kwargs: dict) -> Any:
     """Run one rule and, where its bounded arguments carry their centre values and the
     boxes' radii, also on the centres, intersecting the result with the mean-value form
     ``[y(c)] + [J]·[−r, r]`` (sound for the Lipschitz functions the rules cover; a rule
-    marked ``jump`` widens it by that bound of its discontinuity)."""
+    marked ``jump`` widens it by that bound of its discontinuity) and with the
+    concretization of its affine bounds (``verification.bounds.affine``)."""
     out = rule(*args, **kwargs)
     if not isinstance(out, Jet) or out.jlo is None or out.jhi is None:
         return out
@@ -326,4 +340,13 @@ def apply_rule(rule: Callable[..., Any], args: tuple, kwargs: dict) -> Any:
     tight = Jet(torch.maximum(out.lo, mlo), torch.minimum(out.hi, mhi), out.jlo, out.jhi)
     tight.centre = centre
     tight.rad = rad
-    return tight
+    forms = None
+    form_rule = affine.FORM_RULES.get(rule)
+    if form_rule is not None:
+        forms = form_rule(tight, *args, **kwargs)
+    if forms is None:
+        forms = affine.from_mean_value(out.jlo, out.jhi, centre.lo, centre.hi, rad, extra)
+    flo, fhi = affine.concretize(forms, rad)
+    best = Jet(torch.maximum(tight.lo, flo), torch.minimum(tight.hi, fhi), out.jlo, out.jhi)
+    best.centre, best.rad, best.forms, best.link = centre, rad, forms, tight.link
+    return best

@@ -6,6 +6,10 @@ a Jacobian, ``[J_y]`` ⊇ {Σ ∂f/∂a · J_a + …} by the chain rule evaluate
 intervals (``∂f/∂a`` bounded over the argument's enclosure). Shapes broadcast as
 in torch; Jacobians carry one more trailing axis (the d base variables).
 
+Linear, the activations, the affine arithmetic and the structural operations also have
+a rule for their affine bounds (``verification.bounds.affine.FORM_RULES``, registered
+here); every other operation gets the mean-value form as its affine bounds.
+
 Elementwise functions use their monotonicity and the extrema of their
 derivatives:
 
@@ -25,12 +29,14 @@ cos, sin the ends, ±1 where an extremum lies   −sin, cos on the same interval
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 from typing import Any
 
 import torch
 import torch.nn.functional as tf
 
+from . import affine
 from . import intervals as iv
 from .jet import RULES, Decision, Jet, UnsupportedOperation
 
@@ -274,36 +280,85 @@ def relu(x: Jet, inplace: bool = False) -> Jet:
     return Jet(lo, hi, jlo, jhi)
 
 
-def tanh(x: Jet) -> Jet:
-    tl, th = torch.tanh(x.lo), torch.tanh(x.hi)
-    lo, hi = iv.widen(tl, th)
-    lo, hi = lo.clamp(min=-1.0), hi.clamp(max=1.0)
-    mig = iv.mignitude(x.lo, x.hi)
+def _tanh_parts(lo: torch.Tensor, hi: torch.Tensor) -> tuple[Any, Any, Any, Any]:
+    """tanh on [lo, hi]: its enclosure and that of its derivative."""
+    tl, th = torch.tanh(lo), torch.tanh(hi)
+    vlo, vhi = iv.widen(tl, th)
+    mig = iv.mignitude(lo, hi)
     tm = torch.tanh(mig)
     dlo, dhi = iv.widen(1 - torch.maximum(tl * tl, th * th), 1 - tm * tm)
-    return _apply_derivative(x, dlo.clamp(min=0.0), dhi.clamp(max=1.0), lo, hi)
+    return vlo.clamp(min=-1.0), vhi.clamp(max=1.0), dlo.clamp(min=0.0), dhi.clamp(max=1.0)
+
+
+def tanh(x: Jet) -> Jet:
+    lo, hi, dlo, dhi = _tanh_parts(x.lo, x.hi)
+    return _apply_derivative(x, dlo, dhi, lo, hi)
+
+
+def _sigmoid_parts(lo: torch.Tensor, hi: torch.Tensor) -> tuple[Any, Any, Any, Any]:
+    """σ on [lo, hi]: its enclosure and that of its derivative σ(1 − σ)."""
+    sl, sh = torch.sigmoid(lo), torch.sigmoid(hi)
+    vlo, vhi = iv.widen(sl, sh)
+    dl = torch.minimum(sl * (1 - sl), sh * (1 - sh))
+    mig = iv.mignitude(lo, hi)
+    sm = torch.sigmoid(mig)
+    dlo, dhi = iv.widen(dl, sm * (1 - sm))
+    return vlo.clamp(0, 1), vhi, dlo.clamp(min=0.0), dhi.clamp(max=0.25)
 
 
 def sigmoid(x: Jet) -> Jet:
-    sl, sh = torch.sigmoid(x.lo), torch.sigmoid(x.hi)
-    lo, hi = iv.widen(sl, sh)
-    dl = torch.minimum(sl * (1 - sl), sh * (1 - sh))
-    mig = iv.mignitude(x.lo, x.hi)
-    sm = torch.sigmoid(mig)
-    dlo, dhi = iv.widen(dl, sm * (1 - sm))
-    return _apply_derivative(x, dlo.clamp(min=0.0), dhi.clamp(max=0.25), lo.clamp(0, 1), hi)
+    lo, hi, dlo, dhi = _sigmoid_parts(x.lo, x.hi)
+    return _apply_derivative(x, dlo, dhi, lo, hi)
 
 
-def softplus(x: Jet, beta: float = 1.0, threshold: float = 20.0) -> Jet:
-    lo, hi = iv.widen(tf.softplus(x.lo, beta, threshold), tf.softplus(x.hi, beta, threshold))
+def _softplus_parts(
+    lo: torch.Tensor, hi: torch.Tensor, beta: float, threshold: float
+) -> tuple[Any, Any, Any, Any]:
+    """softplus on [lo, hi]: its enclosure and that of its derivative σ(βx)."""
+    vlo, vhi = iv.widen(tf.softplus(lo, beta, threshold), tf.softplus(hi, beta, threshold))
     # torch's softplus is x itself above the threshold: within e^{-threshold}/β of the
     # smooth form, and the jump there makes it non-monotone by that much.
     jump = math.exp(-threshold) / beta
-    lo, hi = lo - jump, hi + jump
-    dlo = torch.sigmoid(beta * x.lo)
-    dhi = torch.where(x.hi * beta > threshold, torch.ones_like(x.hi), torch.sigmoid(beta * x.hi))
+    dlo = torch.sigmoid(beta * lo)
+    dhi = torch.where(hi * beta > threshold, torch.ones_like(hi), torch.sigmoid(beta * hi))
     dlo, dhi = iv.widen(dlo, dhi)
-    return _apply_derivative(x, dlo.clamp(min=0.0), dhi.clamp(max=1.0), lo, hi)
+    return vlo - jump, vhi + jump, dlo.clamp(min=0.0), dhi.clamp(max=1.0)
+
+
+def softplus(x: Jet, beta: float = 1.0, threshold: float = 20.0) -> Jet:
+    lo, hi, dlo, dhi = _softplus_parts(x.lo, x.hi, beta, threshold)
+    return _apply_derivative(x, dlo, dhi, lo, hi)
+
+
+def _tanh_critical(s: torch.Tensor) -> list[torch.Tensor]:
+    """Where tanh′ = 1 − tanh² equals s ∈ [0, 1]: ±atanh(√(1 − s))."""
+    y = torch.atanh(torch.sqrt((1 - s).clamp(min=0.0, max=1.0)))
+    return [y, -y]
+
+
+def _sigmoid_critical(s: torch.Tensor) -> list[torch.Tensor]:
+    """Where σ′ = σ(1 − σ) equals s ∈ [0, ¼]: σ = (1 ± √(1 − 4s))/2."""
+    r = torch.sqrt((1 - 4 * s).clamp(min=0.0, max=1.0))
+    return [torch.logit((1 + r) / 2), torch.logit((1 - r) / 2)]
+
+
+def _softplus_monotone(beta: float = 1.0, threshold: float = 20.0) -> affine.Monotone:
+    return affine.Monotone(
+        lambda y: tf.softplus(y, beta, threshold),
+        lambda s: [torch.logit(s.clamp(min=0.0, max=1.0)) / beta],
+        curvature=beta / 4,
+        jump=math.exp(-threshold) / beta,
+    )
+
+
+def _softplus_forms(
+    out: Jet, x: Jet, beta: float = 1.0, threshold: float = 20.0
+) -> affine.Affine | None:
+    return affine.monotone_forms(out, x, _softplus_monotone(beta, threshold))
+
+
+TANH = affine.Monotone(torch.tanh, _tanh_critical, curvature=0.77)
+SIGMOID = affine.Monotone(torch.sigmoid, _sigmoid_critical, curvature=0.1)
 
 
 softplus.jump = lambda x, beta=1.0, threshold=20.0: math.exp(-threshold) / beta  # type: ignore[attr-defined]
@@ -935,3 +990,11 @@ def register_rules() -> None:
     }
     RULES.update(table)
     RULES.update(funcs)
+    affine.register(sys.modules[__name__])
+    affine.FORM_RULES.update(
+        {
+            tanh: lambda out, x: affine.monotone_forms(out, x, TANH),
+            sigmoid: lambda out, x: affine.monotone_forms(out, x, SIGMOID),
+            softplus: _softplus_forms,
+        }
+    )
