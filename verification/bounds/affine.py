@@ -393,9 +393,8 @@ def monotone_forms(out: Any, x: Any, f: Monotone) -> Affine | None:
     mag = mag + s * torch.maximum(_spread(fx.alo, rad), _spread(fx.ahi, rad))
     relaxed = _with_slack(alo, blo, ahi, bhi, 4 * iv.UNIT_ROUNDOFF * mag + iv.TINY)
     # the relaxation keeps y's dependence on z even where its own concretization is no
-    # narrower than σ's interval; the constant pair only where it is not finite
-    rlo, rhi = concretize(relaxed, rad)
-    flat = ~torch.isfinite(rlo) | ~torch.isfinite(rhi)
+    # narrower than σ's interval; the constant pair only where it is vacuous (not finite)
+    flat = ~torch.isfinite(relaxed.blo) | ~torch.isfinite(relaxed.bhi)
     zero = torch.zeros_like(relaxed.alo)
     if x.lo.dim() == 2:
         from . import backsub

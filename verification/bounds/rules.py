@@ -280,54 +280,36 @@ def relu(x: Jet, inplace: bool = False) -> Jet:
     return Jet(lo, hi, jlo, jhi)
 
 
-def _tanh_parts(lo: torch.Tensor, hi: torch.Tensor) -> tuple[Any, Any, Any, Any]:
-    """tanh on [lo, hi]: its enclosure and that of its derivative."""
-    tl, th = torch.tanh(lo), torch.tanh(hi)
-    vlo, vhi = iv.widen(tl, th)
-    mig = iv.mignitude(lo, hi)
+def tanh(x: Jet) -> Jet:
+    tl, th = torch.tanh(x.lo), torch.tanh(x.hi)
+    lo, hi = iv.widen(tl, th)
+    lo, hi = lo.clamp(min=-1.0), hi.clamp(max=1.0)
+    mig = iv.mignitude(x.lo, x.hi)
     tm = torch.tanh(mig)
     dlo, dhi = iv.widen(1 - torch.maximum(tl * tl, th * th), 1 - tm * tm)
-    return vlo.clamp(min=-1.0), vhi.clamp(max=1.0), dlo.clamp(min=0.0), dhi.clamp(max=1.0)
-
-
-def tanh(x: Jet) -> Jet:
-    lo, hi, dlo, dhi = _tanh_parts(x.lo, x.hi)
-    return _apply_derivative(x, dlo, dhi, lo, hi)
-
-
-def _sigmoid_parts(lo: torch.Tensor, hi: torch.Tensor) -> tuple[Any, Any, Any, Any]:
-    """σ on [lo, hi]: its enclosure and that of its derivative σ(1 − σ)."""
-    sl, sh = torch.sigmoid(lo), torch.sigmoid(hi)
-    vlo, vhi = iv.widen(sl, sh)
-    dl = torch.minimum(sl * (1 - sl), sh * (1 - sh))
-    mig = iv.mignitude(lo, hi)
-    sm = torch.sigmoid(mig)
-    dlo, dhi = iv.widen(dl, sm * (1 - sm))
-    return vlo.clamp(0, 1), vhi, dlo.clamp(min=0.0), dhi.clamp(max=0.25)
+    return _apply_derivative(x, dlo.clamp(min=0.0), dhi.clamp(max=1.0), lo, hi)
 
 
 def sigmoid(x: Jet) -> Jet:
-    lo, hi, dlo, dhi = _sigmoid_parts(x.lo, x.hi)
-    return _apply_derivative(x, dlo, dhi, lo, hi)
-
-
-def _softplus_parts(
-    lo: torch.Tensor, hi: torch.Tensor, beta: float, threshold: float
-) -> tuple[Any, Any, Any, Any]:
-    """softplus on [lo, hi]: its enclosure and that of its derivative σ(βx)."""
-    vlo, vhi = iv.widen(tf.softplus(lo, beta, threshold), tf.softplus(hi, beta, threshold))
-    # torch's softplus is x itself above the threshold: within e^{-threshold}/β of the
-    # smooth form, and the jump there makes it non-monotone by that much.
-    jump = math.exp(-threshold) / beta
-    dlo = torch.sigmoid(beta * lo)
-    dhi = torch.where(hi * beta > threshold, torch.ones_like(hi), torch.sigmoid(beta * hi))
-    dlo, dhi = iv.widen(dlo, dhi)
-    return vlo - jump, vhi + jump, dlo.clamp(min=0.0), dhi.clamp(max=1.0)
+    sl, sh = torch.sigmoid(x.lo), torch.sigmoid(x.hi)
+    lo, hi = iv.widen(sl, sh)
+    dl = torch.minimum(sl * (1 - sl), sh * (1 - sh))
+    mig = iv.mignitude(x.lo, x.hi)
+    sm = torch.sigmoid(mig)
+    dlo, dhi = iv.widen(dl, sm * (1 - sm))
+    return _apply_derivative(x, dlo.clamp(min=0.0), dhi.clamp(max=0.25), lo.clamp(0, 1), hi)
 
 
 def softplus(x: Jet, beta: float = 1.0, threshold: float = 20.0) -> Jet:
-    lo, hi, dlo, dhi = _softplus_parts(x.lo, x.hi, beta, threshold)
-    return _apply_derivative(x, dlo, dhi, lo, hi)
+    lo, hi = iv.widen(tf.softplus(x.lo, beta, threshold), tf.softplus(x.hi, beta, threshold))
+    # torch's softplus is x itself above the threshold: within e^{-threshold}/β of the
+    # smooth form, and the jump there makes it non-monotone by that much.
+    jump = math.exp(-threshold) / beta
+    lo, hi = lo - jump, hi + jump
+    dlo = torch.sigmoid(beta * x.lo)
+    dhi = torch.where(x.hi * beta > threshold, torch.ones_like(x.hi), torch.sigmoid(beta * x.hi))
+    dlo, dhi = iv.widen(dlo, dhi)
+    return _apply_derivative(x, dlo.clamp(min=0.0), dhi.clamp(max=1.0), lo, hi)
 
 
 def _tanh_critical(s: torch.Tensor) -> list[torch.Tensor]:
