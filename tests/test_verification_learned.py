@@ -228,6 +228,14 @@ def test_verify_certify_writes_a_certificate_and_refines_with_accept(tmp_path, c
         assert (run / "models" / "barrier.pt").read_bytes() == before
     capsys.readouterr()
     assert main([str(run), "--accept", "--no-progress"]) == 2
+    # the branch-and-bound's options reach CertifySettings, which names a bad one
+    for flag, value, name in (
+        ("--cells-per-round", "0", "batch"),
+        ("--back-substitution", "-1", "back_substitution"),
+    ):
+        capsys.readouterr()
+        assert main([*base, flag, value, "--no-progress"]) == 2
+        assert name in capsys.readouterr().err
 
 
 def test_verify_command_gives_the_same_report_on_local_workers(tmp_path, capsys):

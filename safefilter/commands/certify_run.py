@@ -64,6 +64,7 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
             max_cells=args.max_cells,
             back_substitution=args.back_substitution,
             order=args.order,
+            batch=args.cells_per_round,
             seed=args.seed,
             progress=not args.no_progress,
             names=axis_labels(system, len(xb.lo), len(ub.lo)),

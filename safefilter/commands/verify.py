@@ -130,6 +130,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="gap",
         help="split first the cells closest to a proof (gap) or the largest (volume)",
     )
+    c.add_argument(
+        "--cells-per-round",
+        type=int,
+        default=256,
+        metavar="N",
+        help="cells bounded together, one round of the branch-and-bound; with --order gap "
+        "each round refines one level deeper, so fewer reach smaller cells in a budget",
+    )
     p.add_argument(
         "--lipschitz-pairs",
         type=int,
