@@ -164,6 +164,13 @@ def test_write_gives_json_with_every_cell_and_an_html_report(tmp_path) -> None:
         data["verdict"] == cert.verdict() and data["statuses"][data["cells"][0][0]] in cert.status
     )
     assert data["fractions"]["certified"] == pytest.approx(cert.certified_fraction)
+    assert data["search"] == {
+        "order": "gap",
+        "cells_per_round": 256,
+        "initial_cells": 256,
+        "back_substitution": 16,
+        "falsify_points": 1,
+    }
     text = paths["html"].read_text()
     assert cert.verdict() in text.replace("&#x27;", "'") and "x (m)" in text
     assert np.load(paths["counterexamples"])["points"].shape == cert.counterexamples.shape

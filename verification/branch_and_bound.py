@@ -444,6 +444,13 @@ def certify_icbf(
         cells_bounded=bounded,
         out_of_budget=out_of_budget,
         max_splits=int(s.max_splits),
+        search={
+            "order": s.order,
+            "cells_per_round": int(s.batch),
+            "initial_cells": int(s.initial_cells),
+            "back_substitution": int(s.back_substitution),
+            "falsify_points": int(s.falsify_points),
+        },
         names=tuple(s.names) if s.names is not None else None,
         counterexamples_labelled_safe=labelled_safe,
     )

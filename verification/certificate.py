@@ -65,6 +65,9 @@ class Certificate:
         State dimension.
     domain : (lo, hi)
         The box X × U, arrays (n + m,).
+    search : dict
+        How the branch-and-bound ran: its order, cells a round, first grid, depth of
+        back-substitution and falsification points (``CertifySettings``).
     """
 
     cells: np.ndarray
@@ -82,6 +85,7 @@ class Certificate:
     cells_bounded: int
     out_of_budget: bool
     max_splits: int
+    search: dict[str, Any] = field(default_factory=dict)
     names: tuple[str, ...] | None = None
     counterexamples_labelled_safe: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
@@ -216,6 +220,7 @@ class Certificate:
                 "out_of_budget": self.out_of_budget,
                 "max_splits": self.max_splits,
             },
+            "search": self.search,
             "domain": {"lo": lo.tolist(), "hi": hi.tolist(), "n": self.n, "names": self.names},
             "statuses": list(STATUS_NAMES),
         }
