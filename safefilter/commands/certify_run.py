@@ -60,11 +60,16 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
     out = args.out or (args.run_dir / "verification")
     try:
         eps, source = _model_error(args, run)
+        # the branch-and-bound's options given on the command line; CertifySettings
+        # holds their defaults
+        given = {
+            "back_substitution": args.back_substitution,
+            "order": args.order,
+            "batch": args.cells_per_round,
+        }
         settings = CertifySettings(
+            **{k: v for k, v in given.items() if v is not None},
             max_cells=args.max_cells,
-            back_substitution=args.back_substitution,
-            order=args.order,
-            batch=args.cells_per_round,
             seed=args.seed,
             progress=not args.no_progress,
             names=axis_labels(system, len(xb.lo), len(ub.lo)),

@@ -119,24 +119,23 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--back-substitution",
         type=int,
-        default=16,
         metavar="LAYERS",
         help="layers each network layer's bounds are back-substituted through (CROWN; 0: "
-        "forward linear bounds only, cheaper a cell, looser)",
+        "forward linear bounds only, cheaper a cell, looser; default: every layer)",
     )
     c.add_argument(
         "--order",
         choices=("gap", "volume"),
-        default="gap",
-        help="split first the cells closest to a proof (gap) or the largest (volume)",
+        help="split first the cells closest to a proof (gap, the default) or the largest (volume)",
     )
     c.add_argument(
         "--cells-per-round",
         type=int,
-        default=256,
         metavar="N",
-        help="cells bounded together, one round of the branch-and-bound; with --order gap "
-        "each round refines one level deeper, so fewer reach smaller cells in a budget",
+        help="cells bounded together, one round of the branch-and-bound (default: "
+        "CertifySettings.batch); "
+        "with --order gap each round refines one level deeper, so fewer reach smaller "
+        "cells in a budget",
     )
     p.add_argument(
         "--lipschitz-pairs",

@@ -44,7 +44,7 @@ propagates outward-rounded linear bounds through arbitrary torch code in float64
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -148,9 +148,7 @@ def _forms_of(a: Any) -> Affine | None:
 
 
 def _const(a: Any, like: torch.Tensor) -> torch.Tensor:
-    if isinstance(a, torch.Tensor):
-        return a.detach().to(device=like.device, dtype=F64)
-    return torch.as_tensor(a, dtype=F64, device=like.device)
+    return iv.constant(a, like.device)
 
 
 def _expand(f: Affine, shape: torch.Size) -> Affine:
@@ -239,13 +237,6 @@ def _div(out: Any, a: Any, b: Any, rounding_mode: Any = None) -> Affine | None:
         return None
     # 1/c is rounded: y/c = y·fl(1/c)(1 + δ), |δ| ≤ u, so 2u·max|y/c| goes to the offsets
     return _scale(fa, 1.0 / c, out, rel=2 * iv.UNIT_ROUNDOFF)
-
-
-def _neg(out: Any, a: Any) -> Affine | None:
-    fa = _forms_of(a)
-    if fa is None:
-        return None
-    return Affine(-fa.ahi, -fa.bhi, -fa.alo, -fa.blo)
 
 
 def _linear(out: Any, x: Any, weight: Any, bias: Any = None) -> Affine | None:
@@ -413,103 +404,18 @@ def monotone_forms(out: Any, x: Any, f: Monotone) -> Affine | None:
     )
 
 
-# -- structure ---------------------------------------------------------------------------
-def _getitem(out: Any, x: Any, key: Any) -> Affine | None:
-    fx = _forms_of(x)
-    if fx is None:
-        return None
-    k = key if isinstance(key, tuple) else (key,)
-    if any(e is Ellipsis for e in k):
-        k = k + (slice(None),)
-    return Affine(fx.alo[k], fx.blo[key], fx.ahi[k], fx.bhi[key])
-
-
-def _index_select(out: Any, x: Any, dim: int, index: torch.Tensor) -> Affine | None:
-    fx = _forms_of(x)
-    if fx is None:
-        return None
-    dn = dim + fx.blo.dim() if dim < 0 else dim
-    idx = index.to(fx.blo.device)
-    return Affine(
-        fx.alo.index_select(dn, idx),
-        fx.blo.index_select(dn, idx),
-        fx.ahi.index_select(dn, idx),
-        fx.bhi.index_select(dn, idx),
-    )
-
-
-def _lifted(a: Any, d: int, like: torch.Tensor) -> Affine | None:
-    if hasattr(a, "lo"):
-        return _forms_of(a)
-    c = _const(a, like)
-    z = torch.zeros(tuple(c.shape) + (d,), dtype=F64, device=c.device)
-    return Affine(z, c, z, c)
-
-
-def _join(out: Any, items: Sequence[Any], dim: int, join: Any) -> Affine | None:
-    ref = next((_forms_of(a) for a in items if _forms_of(a) is not None), None)
-    if ref is None:
-        return None
-    d = int(ref.alo.shape[-1])
-    forms = [_lifted(a, d, ref.blo) for a in items]
-    if any(f is None for f in forms):
-        return None
-    nd = ref.blo.dim() + (1 if join is torch.stack else 0)
-    dn = dim + nd if dim < 0 else dim
-    full = torch.broadcast_shapes(*[f.blo.shape[:1] for f in forms if f is not None])
-
-    def part(name: str, f: Affine) -> torch.Tensor:
-        t = getattr(f, name)
-        return t.expand(full + t.shape[1:]) if t.dim() else t
-
-    return Affine(
-        *(
-            join([part(name, f) for f in forms if f is not None], dim=dn)
-            for name in ("alo", "blo", "ahi", "bhi")
-        )
-    )
-
-
-def _unsqueeze(out: Any, x: Any, dim: int) -> Affine | None:
-    fx = _forms_of(x)
-    if fx is None:
-        return None
-    dn = dim + fx.blo.dim() + 1 if dim < 0 else dim
-    return Affine(
-        fx.alo.unsqueeze(dn), fx.blo.unsqueeze(dn), fx.ahi.unsqueeze(dn), fx.bhi.unsqueeze(dn)
-    )
-
-
-def _squeeze(out: Any, x: Any, dim: int) -> Affine | None:
-    fx = _forms_of(x)
-    if fx is None:
-        return None
-    dn = dim + fx.blo.dim() if dim < 0 else dim
-    return Affine(fx.alo.squeeze(dn), fx.blo.squeeze(dn), fx.ahi.squeeze(dn), fx.bhi.squeeze(dn))
-
-
-def _identity(out: Any, x: Any, *args: Any, **kwargs: Any) -> Affine | None:
-    return _forms_of(x)
-
-
 def register(rules: Any) -> None:
-    """Fill ``FORM_RULES`` for the rule functions of ``verification.bounds.rules``."""
+    """Fill ``FORM_RULES`` for the arithmetic, Linear and ReLU rules of
+    ``verification.bounds.rules`` (which adds its activations' and its structural
+    operations' own)."""
     FORM_RULES.update(
         {
             rules.add: _add,
             rules.sub: lambda out, a, b, alpha=1: _add(out, a, b, alpha, sign=-1.0),
-            rules.neg: _neg,
             rules.mul: _mul,
             rules.div: _div,
             rules.linear: _linear,
             rules.matmul: _matmul,
             rules.relu: _relu,
-            rules.getitem: _getitem,
-            rules.index_select: _index_select,
-            rules.cat: lambda out, tensors, dim=0: _join(out, tensors, dim, torch.cat),
-            rules.stack: lambda out, tensors, dim=0: _join(out, tensors, dim, torch.stack),
-            rules.unsqueeze: _unsqueeze,
-            rules.squeeze: _squeeze,
-            rules._identity: _identity,
         }
     )

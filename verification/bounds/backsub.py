@@ -100,10 +100,6 @@ class ActivationLink:
     parent: Any
 
 
-def _mag(x: Any) -> torch.Tensor:
-    return torch.maximum(x.lo.abs(), x.hi.abs())
-
-
 def _one_side(
     w: torch.Tensor, bias: torch.Tensor | None, x: Any, lower: bool, depth: int
 ) -> Affine | None:
@@ -129,7 +125,7 @@ def _one_side(
             sel = lam >= 0
             t = torch.where(sel, t_a[:, None, :], t_b[:, None, :])
             absl = lam.abs()
-            y_mag = _mag(link.parent)
+            y_mag = iv.magnitude(link.parent.lo, link.parent.hi)
             t_mag = torch.maximum(t_a.abs(), t_b.abs())
             # the offset's sum errs by γ_{k+2}|Λ||t|; the new Λ = Λ·s errs by u|Λ s| per
             # entry, acting on |y| ≤ y_mag (≤ |Λ| y_mag |s|max, with |s| ≤ 1 + u here
@@ -148,7 +144,7 @@ def _one_side(
         elif isinstance(link, LinearLink):
             wk = link.weight
             inner = wk.shape[0] + 2
-            x_mag = _mag(link.parent)
+            x_mag = iv.magnitude(link.parent.lo, link.parent.hi)
             # |fl(ΛW) − ΛW| ≤ γ |Λ||W|, acting on |x| ≤ x_mag; |fl(Λb) − Λb| ≤ γ |Λ||b|
             vec = x_mag @ wk.abs().T  # (N, k)
             if link.bias is not None:

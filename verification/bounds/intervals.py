@@ -31,6 +31,7 @@ __all__ = [
     "TINY",
     "flush_subnormals",
     "UNIT_ROUNDOFF",
+    "constant",
     "gamma_k",
     "hull",
     "imul",
@@ -72,6 +73,14 @@ def flush_subnormals() -> Iterator[None]:
     finally:
         if supported:
             torch.set_flush_denormal(False)
+
+
+def constant(a: object, device: torch.device) -> torch.Tensor:
+    """A constant (a tensor or a number) as a float64 tensor on ``device`` (float64 and
+    float32 values convert exactly)."""
+    if isinstance(a, torch.Tensor):
+        return a.detach().to(device=device, dtype=torch.float64)
+    return torch.as_tensor(a, dtype=torch.float64, device=device)
 
 
 def gamma_k(k: int) -> float:

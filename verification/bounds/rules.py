@@ -46,10 +46,7 @@ F64 = torch.float64
 
 
 # -- helpers ------------------------------------------------------------------------
-def _const(a: Any, device: torch.device) -> torch.Tensor:
-    if isinstance(a, torch.Tensor):
-        return a.detach().to(device=device, dtype=F64)
-    return torch.as_tensor(a, dtype=F64, device=device)
+_const = iv.constant
 
 
 def _device(*args: Any) -> torch.device:
@@ -331,6 +328,35 @@ def _softplus_monotone(beta: float = 1.0, threshold: float = 20.0) -> affine.Mon
         curvature=beta / 4,
         jump=math.exp(-threshold) / beta,
     )
+
+
+def _on_forms(rule: Any) -> Any:
+    """The affine-bounds rule of a rule that only moves or negates entries (indexing,
+    cat, stack, (un)squeeze, negation, detach): the same rule run on the affine pair,
+    its slopes in a Jacobian's place and its offsets in the value's."""
+
+    def form_rule(out: Jet, *args: Any, **kwargs: Any) -> affine.Affine | None:
+        missing = False
+
+        def swap(a: Any) -> Any:
+            nonlocal missing
+            if isinstance(a, Jet):
+                f = a.forms
+                if f is None:
+                    missing = True
+                    return a
+                return Jet(f.blo, f.bhi, f.alo, f.ahi)
+            if isinstance(a, list | tuple):
+                return type(a)(swap(b) for b in a)
+            return a
+
+        swapped = [swap(a) for a in args]
+        if missing:
+            return None
+        r = rule(*swapped, **kwargs)
+        return affine.Affine(r.jlo, r.lo, r.jhi, r.hi)
+
+    return form_rule
 
 
 def _softplus_forms(
@@ -973,10 +999,18 @@ def register_rules() -> None:
     RULES.update(table)
     RULES.update(funcs)
     affine.register(sys.modules[__name__])
-    affine.FORM_RULES.update(
-        {
-            tanh: lambda out, x: affine.monotone_forms(out, x, TANH),
-            sigmoid: lambda out, x: affine.monotone_forms(out, x, SIGMOID),
-            softplus: _softplus_forms,
-        }
+    structural: tuple[Any, ...] = (
+        neg,
+        getitem,
+        index_select,
+        cat,
+        stack,
+        unsqueeze,
+        squeeze,
+        _identity,
     )
+    forms: dict[Any, Any] = {rule: _on_forms(rule) for rule in structural}
+    forms[tanh] = lambda out, x: affine.monotone_forms(out, x, TANH)
+    forms[sigmoid] = lambda out, x: affine.monotone_forms(out, x, SIGMOID)
+    forms[softplus] = _softplus_forms
+    affine.FORM_RULES.update(forms)
