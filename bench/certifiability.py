@@ -4,7 +4,7 @@ cell, and how much of that the certified enclosures add.
 ::
 
     python bench/certifiability.py RUN_DIR [--points 20000] [--cells 64] [--samples 400]
-                                           [--depths 0,16] [--simple-law]
+                                           [--depths 0,16] [--simple-law] [--cap C]
 
 Prints, for the run's h_θ, F_θ and learned φ over the verifier's padded box:
 
@@ -16,6 +16,10 @@ Prints, for the run's h_θ, F_θ and learned φ over the verifier's padded box:
   bounds only) the median width of their certified enclosures
   (``verification.bounds.bound_icbf``), the fraction of the cells on which the bounded
   condition is proven, and the time per cell.
+
+With ``--cap C`` the barrier is min(h_θ, C) (``learning.networks.capped_barrier``): it
+also prints the fraction of S where h_θ < C, and the cells start at 1/8; F's enclosure
+is the median over the cells it was bounded on (not those where h sits at the cap).
 
 A cell is certifiable only where the margin exceeds q's range in it; the ratio of
 the enclosure's width to the sampled range is what the bounds lose.
@@ -34,6 +38,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from learning.checkpoints import load_run  # noqa: E402
+from learning.networks import capped_barrier  # noqa: E402
 from learning.phi import LearnedPhi  # noqa: E402
 from safefilter.torch_models import icbf_pq_torch  # noqa: E402
 from verification import point_margin  # noqa: E402
@@ -50,11 +55,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--depths", default="0,16", help="back-substitution depths compared")
     ap.add_argument("--simple-law", action="store_true", help="phi = -K (u - pi(x))")
+    ap.add_argument("--cap", type=float, help="bound h = min(h_θ, CAP) instead of h_θ")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     run = load_run(args.run_dir)
-    h, F, pi = float64_copy(run.barrier), float64_copy(run.dynamics), float64_copy(run.policy)
+    barrier = run.barrier if args.cap is None else capped_barrier(run.barrier, args.cap)
+    h, F, pi = float64_copy(barrier), float64_copy(run.dynamics), float64_copy(run.policy)
     phi = LearnedPhi(pi, F, run.gain, simple=args.simple_law)
     xb = run.system.state_box().padded(0.1)
     ub = run.system.input_set.bounding_box().padded(0.2)
@@ -74,12 +81,15 @@ def main() -> None:
     hq = np.quantile(hv[in_s].detach().numpy(), [0.01, 0.5, 0.99])
     print("h on S: 1% {:.4f}, median {:.4f}, 99% {:.4f}".format(*hq))
     print(f"violations on S: {int(((margin < 0) & in_s).sum())}")
+    if args.cap is not None:
+        below = float((hv[in_s] < args.cap).double().mean())
+        print(f"fraction of S where h_θ < cap {args.cap:g}: {below:.4f}")
     depths = [int(v) for v in args.depths.split(",")]
     k = args.samples
     c = z[in_s][: args.cells]
     print("| cell | sampled h / F / q range | depth | enclosure h / F / q | proven | ms a cell |")
     print("|---|---|---:|---|---:|---:|")
-    for div in (16, 32, 64, 256, 1024):
+    for div in (16, 32, 64, 256, 1024) if args.cap is None else (8, 16, 32, 64, 256):
         w = (hi - lo) / div
         boxes = torch.stack([c - w / 2, c + w / 2], 1)
         r = torch.rand(len(c), k, d, generator=g, dtype=torch.float64)
@@ -99,7 +109,7 @@ def main() -> None:
             ms = (time.perf_counter() - t0) / len(c) * 1e3
             widths = [
                 float((b.h[1] - b.h[0]).median()),
-                float((b.F[1] - b.F[0]).amax(-1).median()),
+                float((b.F[1] - b.F[0]).amax(-1).nan_to_num(posinf=float("nan")).nanmedian()),
                 float((b.q[1] - b.q[0]).median()),
             ]
             proven = float((b.q[1] <= args.v_max * b.p_norm_min).double().mean())

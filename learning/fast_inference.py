@@ -299,17 +299,22 @@ class NumpyBarrier:
         self.features = f = _Features(module.features)
         self.mlp = _MLP(module.mlp, f.mean, f.std, float(module.out_scale))
         self.n = self.features.n
+        self.cap: float | None = getattr(module, "cap", None)
+        """c of h = min(ĥ, c) (``BarrierNet.cap``); None: h = ĥ."""
 
     def rows(self, x: np.ndarray, u: np.ndarray) -> BarrierRows:
-        """h (1,), dh_dx (1, n), dh_du (1, m)."""
+        """h (1,), dh_dx (1, n), dh_du (1, m); where ĥ > cap, h = cap and both are 0."""
         r, Jr = self.features.raw_and_jacobian(_as_float(x), _as_float(u))
         y, Jy = self.mlp.value_and_jacobian(r)
         g = Jy @ Jr
+        if self.cap is not None and y[0] > self.cap:
+            y, g = np.full_like(y, self.cap), np.zeros_like(g)
         return BarrierRows(y, g[:, : self.n], g[:, self.n :])
 
     def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """h (1,) alone (one forward pass, no Jacobian): the filter's barrier guard."""
-        return self.mlp.value(self.features.raw(_as_float(x), _as_float(u)))
+        y = self.mlp.value(self.features.raw(_as_float(x), _as_float(u)))
+        return y if self.cap is None else np.minimum(y, self.cap)
 
 
 class NumpyStructuredBarrier:

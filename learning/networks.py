@@ -3,7 +3,8 @@
 - ``DynamicsNet`` F_θ(x (N,n), u (N,m)) -> ẋ (N,n): MLP 4×128, tanh;
 - ``PolicyNet`` π_θ(x (N,n)) -> u (N,m): MLP 2×128, ReLU;
 - ``BarrierNet`` h_θ(x (N,n), u (N,m)) -> h (N,): MLP 4×128, ReLU (the paper) or
-  Softplus / tanh (smooth ∂h/∂u); h ≥ 0 means safe.
+  Softplus / tanh (smooth ∂h/∂u); h ≥ 0 means safe; optionally capped,
+  h = min(ĥ, c) (``BarrierNet.cap``, ``capped_barrier``).
 
 Normalization lives inside each module as buffers (saved in its state dict):
 inputs are standardized with the training data's mean and standard deviation,
@@ -14,6 +15,8 @@ network 2π-periodic in them.
 
 from __future__ import annotations
 
+import copy
+import math
 from typing import Any
 
 import torch
@@ -33,6 +36,8 @@ __all__ = [
     "PolicyNet",
     "BarrierNet",
     "build_network",
+    "capped_barrier",
+    "check_cap",
     "state_shapes",
     "check_state_shapes",
     "NETWORKS",
@@ -359,7 +364,14 @@ class PolicyNet(nn.Module):
 
 
 class BarrierNet(nn.Module):
-    """h_θ(x, u) = scale · MLP(features(x, u)), (N,); h ≥ 0 safe."""
+    """h_θ(x, u) = min(ĥ, c), ĥ = scale · MLP(features(x, u)), (N,); h ≥ 0 safe.
+
+    ``cap`` c > 0 (units of h; None: no cap, h = ĥ). The cap leaves S = {h ≥ 0} =
+    {ĥ ≥ 0} as it is. Where ĥ > c, h is the constant c, so ∂h/∂x = ∂h/∂u = 0 and the
+    ICBF condition reads 0 ≥ −γ(c), true for every class-K γ: the condition has to hold
+    only on {ĥ ≤ c}, which holds ∂S, and a certificate proves it on any cell where
+    ĥ ≥ c from the bounds of ĥ's value alone (docs/design.md §7.2, "Capped barrier").
+    """
 
     kind = "barrier"
     out_scale: torch.Tensor
@@ -371,6 +383,7 @@ class BarrierNet(nn.Module):
         hidden: tuple[int, ...] = (128,) * 4,
         activation: str = "relu",
         angle_indices: tuple[int, ...] = (),
+        cap: float | None = None,
     ):
         super().__init__()
         self.state_dim, self.input_dim = int(state_dim), int(input_dim)
@@ -378,11 +391,13 @@ class BarrierNet(nn.Module):
         self.features = _Features(self.state_dim, self.input_dim, tuple(angle_indices))
         self.mlp = MLP(self.features.dim, 1, self.hidden, activation)
         self.register_buffer("out_scale", torch.ones(()))
+        self.cap = check_cap(cap)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         _check_batch("x", x, self.state_dim)
         _check_batch("u", u, self.input_dim)
-        return self.out_scale * self.mlp(self.features(x, u))[:, 0]
+        h = self.out_scale * self.mlp(self.features(x, u))[:, 0]
+        return h if self.cap is None else torch.clamp(h, max=self.cap)
 
     def fit_normalization(self, x: torch.Tensor, u: torch.Tensor, scale: float = 1.0) -> None:
         """Standardize with samples x (N,n), u (N,m); ``scale`` sets the units of h."""
@@ -393,6 +408,33 @@ class BarrierNet(nn.Module):
     def architecture(self) -> dict[str, Any]:
         """JSON-able constructor arguments."""
         return _arch(self)
+
+
+def check_cap(cap: Any) -> float | None:
+    """``cap`` as a float c > 0 (units of h), or None for no cap; anything else raises."""
+    if cap is None:
+        return None
+    try:
+        c = float(cap)
+    except (TypeError, ValueError) as err:
+        raise ProblemError(
+            f"cap must be a finite float > 0 (units of h) or None, got {cap!r}"
+        ) from err
+    if not (math.isfinite(c) and c > 0):
+        raise ProblemError(
+            f"cap must be a finite float > 0 (units of h) or None, got {cap!r}: a cap ≤ 0 "
+            "would change the safe set {h ≥ 0}"
+        )
+    return c
+
+
+def capped_barrier(barrier: BarrierNet, cap: float | None) -> BarrierNet:
+    """A copy of ``barrier`` with h = min(ĥ, cap) (``BarrierNet``); the original is kept."""
+    if not isinstance(barrier, BarrierNet):
+        raise ProblemError(f"barrier must be a BarrierNet, got {type(barrier).__name__}")
+    out = copy.deepcopy(barrier)
+    out.cap = check_cap(cap)
+    return out
 
 
 NETWORKS: dict[str, type[nn.Module]] = {
@@ -411,6 +453,8 @@ def _arch(module: Any) -> dict[str, Any]:
             "saturation_priority_fraction": module.saturation_priority_fraction,
         }
         if module.kind == "policy"
+        else {"cap": module.cap}
+        if module.kind == "barrier" and module.cap is not None
         else {}
     )
     return {
@@ -530,6 +574,8 @@ def build_network(arch: dict[str, Any]) -> nn.Module:
                 ),
             }
             if arch["kind"] == "policy"
+            else {"cap": arch.get("cap")}
+            if arch["kind"] == "barrier"
             else {}
         )
         return cls(  # type: ignore[call-arg]

@@ -170,6 +170,7 @@ def test_write_gives_json_with_every_cell_and_an_html_report(tmp_path) -> None:
         "initial_cells": 256,
         "back_substitution": 16,
         "falsify_points": 1,
+        "split": "widest",
     }
     text = paths["html"].read_text()
     assert cert.verdict() in text.replace("&#x27;", "'") and "x (m)" in text
@@ -206,7 +207,11 @@ def test_bad_arguments_are_named(kwargs, match) -> None:
 
 @pytest.mark.parametrize(
     "kwargs, match",
-    [({"order": "depth"}, "order"), ({"back_substitution": -1}, "back_substitution")],
+    [
+        ({"order": "depth"}, "order"),
+        ({"back_substitution": -1}, "back_substitution"),
+        ({"split": "longest"}, "split"),
+    ],
 )
 def test_bad_settings_are_named(kwargs, match) -> None:
     with pytest.raises(ProblemError, match=match):
@@ -245,6 +250,36 @@ def test_cells_and_statuses_are_the_same_on_local_workers() -> None:
     a = serial.counterexamples[np.lexsort(serial.counterexamples.T)]
     b = local.counterexamples[np.lexsort(local.counterexamples.T)]
     np.testing.assert_array_equal(a, b)
+
+
+def test_smear_split_cuts_across_the_direction_h_changes_along() -> None:
+    """h = 1 − 4x² − 0.01u² on cells wider in u: ``"smear"`` halves x (|∂h/∂x|·w_x =
+    8|x|·w_x dominates), ``"widest"`` halves u; a cell where h is flat falls back to the
+    widest side."""
+    from verification.bounds import bound_icbf
+    from verification.branch_and_bound import CellRule, split_dimension
+
+    def h(x, u):
+        return 1 - 4 * x[:, 0] ** 2 - 0.01 * u[:, 0] ** 2
+
+    def flat(x, u):
+        return torch.clamp(h(x, u), max=0.5)
+
+    centres = torch.tensor([[0.3, 0.0], [-0.5, 0.2], [0.0, 0.0]], dtype=torch.float64)
+    half = torch.tensor([0.05, 0.4], dtype=torch.float64)
+    boxes = torch.stack([centres - half, centres + half], 1)
+    b = bound_icbf(h, integrator, damping, boxes, 1)
+    rule = dict(n=1, gamma=1.0, v_max=1.0, model_error=0.0, falsify_points=0)
+    smear = split_dimension(boxes, b, CellRule(**rule, split="smear", span=(1.0, 1.0)))
+    widest = split_dimension(boxes, b, CellRule(**rule, split="widest", span=(1.0, 1.0)))
+    assert smear[:2].tolist() == [0, 0] and widest.tolist() == [1, 1, 1]
+    # relative to a domain 100x wider in u, u is the narrow side
+    assert split_dimension(boxes, b, CellRule(**rule, span=(1.0, 100.0))).tolist() == [0, 0, 0]
+    top = torch.tensor([[[-0.01, -0.3], [0.01, 0.3]]], dtype=torch.float64)
+    bf = bound_icbf(flat, integrator, damping, top, 1)
+    assert float(bf.p[1][0, 0]) == 0 and float(bf.dh_dx[1][0, 0]) == 0
+    smear_rule = CellRule(**rule, split="smear", span=(1.0, 1.0))
+    assert split_dimension(top, bf, smear_rule).tolist() == [1]
 
 
 def test_gap_and_volume_orders_end_at_the_same_cells() -> None:

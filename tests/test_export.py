@@ -31,7 +31,7 @@ from learning.fast_inference import (  # noqa: E402
     NumpyPolicy,
     NumpyStructuredBarrier,
 )
-from learning.networks import BarrierNet, DynamicsNet, PolicyNet  # noqa: E402
+from learning.networks import BarrierNet, DynamicsNet, PolicyNet, capped_barrier  # noqa: E402
 from learning.shaping import StructuredBarrier  # noqa: E402
 from safefilter.class_k import CubicClassK  # noqa: E402
 from safefilter.filter import ICBFFilter  # noqa: E402
@@ -81,9 +81,12 @@ def _filter(
     guards: str = "all",
     margin: float = 0.005,
     switching: bool = False,
+    cap: float | None = None,
     **options: Any,
 ) -> ICBFFilter:
     dyn, pol, bar = _modules() if modules is None else modules
+    if cap is not None:
+        bar = capped_barrier(bar, cap)
     F, pi, h = NumpyDynamics(dyn), NumpyPolicy(pol), NumpyBarrier(bar)
     policy: Any = GoalSwitchingPolicy.for_system(pi, sf.Vehicle()) if switching else pi
     phi = TrackingLaw(policy, F, 10.0) if law == "tracking" else SimpleTrackingLaw(policy, 10.0)
@@ -138,6 +141,7 @@ CONFIGS = {
     "simple law, cubic gamma": dict(law="simple", gamma=CubicClassK(2.0)),
     "margin 0.05, no warm start": dict(margin=0.05, warm_start=False),
     "goal switching": dict(switching=True),
+    "capped barrier": dict(cap=0.02),
 }
 
 

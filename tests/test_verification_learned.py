@@ -238,6 +238,38 @@ def test_verify_certify_writes_a_certificate_and_refines_with_accept(tmp_path, c
         assert name in capsys.readouterr().err
 
 
+def test_verify_certify_cap_certifies_and_installs_the_capped_barrier(tmp_path, capsys):
+    """``--cap C --accept``: the certificate of min(h_θ, C) in certificate-capped/, the capped
+    barrier installed with the old one kept; a bad cap and a cap without --certify fail."""
+    from learning.checkpoints import load_network
+    from safefilter.commands.verify import main
+
+    run = _fake_run(tmp_path)
+    out = tmp_path / "out"
+    before = (run / "models" / "barrier.pt").read_bytes()
+    old = load_network(run / "models" / "barrier")
+    base = [str(run), "--certify", "--budget-s", "20", "--max-cells", "600", "--out", str(out)]
+    assert main([*base, "--cap", "0.05", "--accept", "--no-progress"]) == 0
+    cert = json.loads((out / "certificate-capped" / "certificate.json").read_text())
+    assert cert["barrier"]["cap"] == 0.05
+    assert not (out / "certificate").exists()
+    assert (run / "models" / "barrier_before_refinement.pt").read_bytes() == before
+    new = load_network(run / "models" / "barrier")
+    x = torch.rand(400, new.state_dim) * 2 - 1
+    u = torch.rand(400, new.input_dim) - 0.5
+    with torch.no_grad():
+        assert new.cap == 0.05 and torch.equal(new(x, u), torch.clamp(old(x, u), max=0.05))
+    for flags in (["--cap", "-1"], ["--cap", "many"]):
+        capsys.readouterr()
+        assert main([*base, *flags, "--no-progress"]) == 2
+        assert "cap" in capsys.readouterr().err
+    assert main([str(run), "--cap", "0.05", "--no-progress"]) == 2
+    assert "--cap" in capsys.readouterr().err
+    # --accept with nothing to install fails before any cell is bounded
+    assert main([*base, "--accept", "--no-progress"]) == 2
+    assert "needs --refine or --cap" in capsys.readouterr().err
+
+
 def test_verify_command_gives_the_same_report_on_local_workers(tmp_path, capsys):
     """The checking step's chunks on two worker processes (the run rebuilt in each) give the
     report a single process gives, timing and command aside."""

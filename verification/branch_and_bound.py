@@ -14,9 +14,10 @@ The statement (docs/design.md §7.2) for a cell C ⊂ X × U is one of
 * **undecided**: neither, when the cell reached the size floor or the budget ran out.
 
 Branch-and-bound: the domain is tiled by a grid, then each undecided cell is
-halved along its widest dimension (relative to the domain) and its halves are
-bounded again, largest cells first, until every cell is decided, at the floor
-(``max_splits`` halvings), or the time or cell budget is spent.
+halved (along its widest dimension relative to the domain, or across the direction
+h changes most along: ``CertifySettings.split``) and its halves are bounded again,
+those closest to a proof first (``CertifySettings.order``), until every cell is
+decided, at the floor (``max_splits`` halvings), or the time or cell budget is spent.
 
 Fractions are of the volume not proven outside (a superset of S): the part of S
 where the condition is not proven is at most (falsified + undecided) of it.
@@ -37,6 +38,7 @@ import torch
 from solvers.exceptions import ProblemError
 
 from .bounds import bound_icbf, float64_copy
+from .bounds import intervals as iv
 from .bounds.backsub import MAX_DEPTH
 from .certificate import STATUS_NAMES, Certificate
 from .model_source import loaded_models, model_source
@@ -74,12 +76,21 @@ class CertifySettings:
     device : str, optional
         Where the boxes are bounded: ``"cpu"``, ``"cuda"``; None: CUDA when torch sees
         a GPU, else the CPU. Torch modules are copied there in float64.
-    order : {"gap", "volume"}
-        Which undecided cells are split first: ``"gap"``, those whose bound came closest
+    order : {"gap", "volume"}, optional
+        Which undecided cells are split first (None: ``"volume"`` for a barrier with a
+        cap, else ``"gap"``): ``"gap"``, those whose bound came closest
         to proving the condition (the smallest ``max q_ε − v_max min ‖p‖`` of their
-        parent), so a budget that cannot decide every cell refines where proofs are
+        parent, and for a barrier with a cap c also ``γ(c) − γ(min h)``, how far its h
+        is from the cap), so a budget that cannot decide every cell refines where proofs are
         near; ``"volume"``, the largest (breadth first). Both end at the same cells when
         the budget decides everything.
+    split : {"smear", "widest"}, optional
+        The dimension an undecided cell is halved along (``split_dimension``): where h's
+        enclosure changes most (``"smear"``) or the widest relative to the domain (None:
+        ``"smear"`` for a barrier with a cap, else ``"widest"``). On the vehicle run's
+        h_θ capped at 0.01, ``"volume"`` with ``"smear"`` certifies 31.7 % of S in 150 s
+        against 9.5 % with ``"gap"`` (docs/findings.md, "Certificates of the learned
+        barriers"): the gap order spends the budget deep in a few cells.
     back_substitution : int
         Layers each network layer's output is back-substituted through for its affine
         bounds (``verification.bounds.backsub``, CROWN); 0: forward affine bounds only,
@@ -96,8 +107,9 @@ class CertifySettings:
     progress: bool = True
     names: tuple[str, ...] | None = None
     device: str | None = None
-    order: str = "gap"
+    order: str | None = None
     back_substitution: int = MAX_DEPTH
+    split: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("initial_cells", "batch", "max_cells"):
@@ -105,12 +117,20 @@ class CertifySettings:
                 raise ProblemError(f"{name} must be a positive int, got {getattr(self, name)!r}")
         if int(self.max_splits) < 0 or int(self.falsify_points) < 0:
             raise ProblemError("max_splits and falsify_points must be nonnegative ints")
-        if self.order not in ("gap", "volume"):
-            raise ProblemError(f'order must be "gap" or "volume", got {self.order!r}')
+        if self.order not in (None, "gap", "volume"):
+            raise ProblemError(f'order must be "gap", "volume" or None, got {self.order!r}')
+        if self.split not in (None, "smear", "widest"):
+            raise ProblemError(f'split must be "smear", "widest" or None, got {self.split!r}')
         if int(self.back_substitution) < 0:
             raise ProblemError(
                 f"back_substitution must be a nonnegative int, got {self.back_substitution!r}"
             )
+
+    def resolved(self, cap: float | None) -> tuple[str, str]:
+        """``(order, split)`` for a barrier with cap ``cap`` (None: no cap)."""
+        order = self.order or ("gap" if cap is None else "volume")
+        split = self.split or ("widest" if cap is None else "smear")
+        return order, split
 
 
 def _box(name: str, box: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -159,13 +179,19 @@ class CellRule:
     model_error: float
     falsify_points: int
     back_substitution: int = MAX_DEPTH
+    split: str = "widest"
+    span: tuple[float, ...] | None = None
+    """The domain's widths (d,), for ``split="widest"``."""
+    cap: float | None = None
+    """The barrier's cap c (h = min(ĥ, c), ``learning.networks.BarrierNet.cap``), or None."""
 
 
 def classify_cells(
     models: Any, cells: torch.Tensor, rule: CellRule, seed: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Status codes (N,) of cells (N, 2, d), the counterexamples found (K, d) and each
-    cell's gap ``max q_ε − v_max · min ‖p‖`` (N,; ≤ 0 where certified, units of h / s).
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Status codes (N,) of cells (N, 2, d), the counterexamples found (K, d), each
+    cell's gap ``max q_ε − v_max · min ‖p‖`` (N,; ≤ 0 where certified, units of h / s)
+    and the dimension to halve it along (N,; ``split_dimension``).
 
     ``models`` is ``(h, F, phi)`` in float64; each undecided cell is tested at its
     centre and at ``rule.falsify_points`` points of ``cell_offsets``.
@@ -173,7 +199,17 @@ def classify_cells(
     h64, F64, phi64 = models
     n, d = rule.n, cells.shape[-1]
     dev = cells.device
-    b = bound_icbf(h64, F64, phi64, cells, n, rule.gamma, rule.model_error, rule.back_substitution)
+    b = bound_icbf(
+        h64,
+        F64,
+        phi64,
+        cells,
+        n,
+        rule.gamma,
+        rule.model_error,
+        rule.back_substitution,
+        dynamics_on=None if rule.cap is None else _resolved(rule.cap),
+    )
     status = torch.full((len(cells),), UNDECIDED, dtype=torch.long, device=dev)
     outside = b.h[1] < 0
     proven = (b.q[1] <= rule.v_max * b.p_norm_min) & ~outside
@@ -199,7 +235,47 @@ def classify_cells(
             found = zz[first[idx], idx]
             status[torch.nonzero(open_)[:, 0][idx]] = FALSIFIED
     gap = torch.nan_to_num(b.q[1] - rule.v_max * b.p_norm_min, nan=math.inf)
-    return status, found, gap
+    if rule.cap is not None:
+        # a capped barrier's cell is also proven once h ≥ c on all of it (h is then the
+        # constant c and q = −γ(c)): its distance to that proof, in the units of q
+        gap = torch.minimum(gap, _gamma_gap(rule.gamma, rule.cap, b.h[0]))
+    return status, found, gap, split_dimension(cells, b, rule)
+
+
+def _resolved(cap: float) -> Callable[[Any], torch.Tensor]:
+    """For a capped barrier: bound F and φ only on cells where h's enclosure is narrower
+    than the cap c. On a wider one γ(h) alone is uncertain by more than γ(c), the margin
+    the condition has inside S, so its proof would fail there and F and φ would cost the
+    cell three times its h; such a cell is split until h is resolved or h ≥ c on it."""
+    return lambda hb: (hb[1] - hb[0]) < cap
+
+
+def _gamma_gap(gamma: Any, cap: float, h_lo: torch.Tensor) -> torch.Tensor:
+    """``γ(c) − γ(h_lo)`` (N,), ≥ 0 where h_lo ≤ c (units of h / s)."""
+    if callable(gamma):
+        with torch.no_grad():
+            top = torch.as_tensor(gamma(torch.full_like(h_lo, cap)), dtype=torch.float64)
+            return top - torch.as_tensor(gamma(h_lo), dtype=torch.float64)
+    return float(gamma) * (cap - h_lo)
+
+
+def split_dimension(cells: torch.Tensor, b: Any, rule: CellRule) -> torch.Tensor:
+    """The dimension (N,) to halve each cell along. ``rule.split="widest"``: the largest
+    width w_i relative to the domain's. ``"smear"``: the largest ``max |∂h/∂z_i| · w_i``
+    over the cell's Jacobian enclosure, the first-order share of dimension i in the
+    width of h's enclosure (the smear rule of interval branch-and-bound), so a cell is
+    cut across the direction h changes along; where h's enclosure is flat in every
+    dimension, the widest."""
+    w = cells[:, 1] - cells[:, 0]
+    span = torch.ones(w.shape[-1], dtype=w.dtype, device=w.device)
+    if rule.span is not None:
+        span = torch.as_tensor(rule.span, dtype=w.dtype, device=w.device)
+    widest = (w / span).argmax(-1)
+    if rule.split != "smear":
+        return widest
+    jac = torch.cat([iv.magnitude(*b.dh_dx), iv.magnitude(*b.p)], -1)
+    smear = torch.nan_to_num(jac * w, nan=math.inf, posinf=math.inf)
+    return torch.where(smear.amax(-1) > 0, smear.argmax(-1), widest)
 
 
 def cell_offsets(cells: torch.Tensor, k: int, seed: int) -> torch.Tensor:
@@ -228,11 +304,11 @@ class CellTask:
     seed: int
 
 
-def classify_task(task: CellTask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def classify_task(task: CellTask) -> tuple[np.ndarray, ...]:
     """``classify_cells`` in a worker (the models rebuilt once per process)."""
     h, F, phi, _ = loaded_models(task.source, float64_copy)
-    status, found, gap = classify_cells((h, F, phi), torch.tensor(task.cells), task.rule, task.seed)
-    return status.numpy(), found.numpy(), gap.numpy()
+    out = classify_cells((h, F, phi), torch.tensor(task.cells), task.rule, task.seed)
+    return tuple(t.numpy() for t in out)
 
 
 def _classify_on(
@@ -242,17 +318,22 @@ def _classify_on(
     rule: CellRule,
     seed: int,
     dev: torch.device,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, ...]:
     """Split a round's cells into batches, classify them on the executor, in order."""
     parts = torch.split(cells.cpu(), max(1, math.ceil(len(cells) / runner.workers)))
     tasks = [CellTask(recipe, p.numpy(), rule, seed) for p in parts]
-    got: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    got: dict[int, tuple[np.ndarray, ...]] = {}
     for k, out in runner.map_unordered(classify_task, tasks):
         got[k] = out
-    status, found, gap = (
-        torch.cat([torch.as_tensor(got[k][i]) for k in range(len(tasks))]).to(dev) for i in range(3)
+    return tuple(
+        torch.cat([torch.as_tensor(got[k][i]) for k in range(len(tasks))]).to(dev) for i in range(4)
     )
-    return status, found, gap
+
+
+def _cap_of(h: Any) -> float | None:
+    """The cap c of a barrier that declares one (``BarrierNet.cap``: h = min(ĥ, c))."""
+    cap = getattr(h, "cap", None)
+    return None if cap is None else float(cap)
 
 
 def _on(fn: Any, device: torch.device) -> Any:
@@ -331,8 +412,18 @@ def certify_icbf(
     if s.names is not None and len(s.names) != d:
         raise ProblemError(f"settings.names must have n + m = {d} labels, got {len(s.names)}")
     dev = torch.device(s.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    cap = _cap_of(h)
+    order_rule, split_rule = s.resolved(cap)
     rule = CellRule(
-        n, gamma, float(v_max), float(model_error), int(s.falsify_points), int(s.back_substitution)
+        n,
+        gamma,
+        float(v_max),
+        float(model_error),
+        int(s.falsify_points),
+        int(s.back_substitution),
+        split_rule,
+        tuple(float(w) for w in hi - lo),
+        cap,
     )
     span = torch.as_tensor(hi - lo, dtype=torch.float64, device=dev)
     t0 = time.perf_counter()
@@ -376,7 +467,7 @@ def certify_icbf(
                 out_of_budget = True
                 break
             order = torch.argsort(volume(frontier), descending=True, stable=True)
-            if s.order == "gap":
+            if order_rule == "gap":
                 order = order[torch.argsort(priority[order], stable=True)]
             frontier, depth, priority = frontier[order], depth[order], priority[order]
             per_round = s.batch * (1 if runner is None else max(1, runner.workers))
@@ -385,9 +476,11 @@ def certify_icbf(
             frontier, depth, priority = frontier[take:], depth[take:], priority[take:]
             bounded += take
             if runner is None:
-                status, found, gap = classify_cells(models, cells, rule, int(s.seed))
+                status, found, gap, cut = classify_cells(models, cells, rule, int(s.seed))
             else:
-                status, found, gap = _classify_on(runner, recipe, cells, rule, int(s.seed), dev)
+                status, found, gap, cut = _classify_on(
+                    runner, recipe, cells, rule, int(s.seed), dev
+                )
             if len(found):
                 cex.append(found)
             open_ = status == UNDECIDED
@@ -401,8 +494,7 @@ def certify_icbf(
                 bar.refresh()
             split = open_ & ~floor
             if bool(split.any()):
-                sc, sd = cells[split], cdepth[split]
-                dim = ((sc[:, 1] - sc[:, 0]) / span).argmax(-1)
+                sc, sd, dim = cells[split], cdepth[split], cut[split]
                 rows = torch.arange(len(sc), device=dev)
                 mid = (sc[rows, 0, dim] + sc[rows, 1, dim]) / 2
                 left, right = sc.clone(), sc.clone()
@@ -445,11 +537,12 @@ def certify_icbf(
         out_of_budget=out_of_budget,
         max_splits=int(s.max_splits),
         search={
-            "order": s.order,
+            "order": order_rule,
             "cells_per_round": int(s.batch),
             "initial_cells": int(s.initial_cells),
             "back_substitution": int(s.back_substitution),
             "falsify_points": int(s.falsify_points),
+            "split": split_rule,
         },
         names=tuple(s.names) if s.names is not None else None,
         counterexamples_labelled_safe=labelled_safe,

@@ -201,6 +201,10 @@ class _Builder:
         x, u = ca.MX.sym("x", n), ca.MX.sym("u", m)
         self.F = ca.Function("F", [x, u], [mlp(dyn.mlp, features(dyn.features, x, u))])
         h_expr = mlp(bar.mlp, features(bar.features, x, u))
+        if bar.cap is not None:
+            # h = min(ĥ, c) (BarrierNet.cap): ĥ > c gives h = c and a zero gradient, as the
+            # numpy barrier does
+            h_expr = ca.if_else(h_expr > bar.cap, bar.cap, h_expr)
         self.h = ca.Function("h", [x, u], [h_expr])
         grad = fold_constant_transposes([x, u], ca.gradient(h_expr, ca.vertcat(x, u)))
         self.h_grad = ca.Function("h_grad", [x, u], [h_expr, grad[:n], grad[n:]])

@@ -3,16 +3,19 @@
 ::
 
     safefilter verify RUN_DIR --certify [--budget-s S] [--model-error EPS|auto]
-                              [--refine ROUNDS] [--accept] [--out DIR]
+                              [--cap C|auto] [--refine ROUNDS] [--accept] [--out DIR]
 
 Certifies h_θ with F_θ and the learned φ over the same padded box as the
 sampling report (``verification.certify_icbf``, docs/design.md §7.2) and writes
 ``OUT/certificate/{certificate.json, report.html, counterexamples.npz}`` (OUT
-defaults to ``RUN_DIR/verification``). With ``--refine R`` the counterexamples and
-undecided cells train a copy of h_θ for R rounds (``learning.certified_refinement``);
-the best certified round whose held-out sign accuracy is at least the run's is
-written to ``OUT/certificate-refined/`` with its certificate. ``--accept`` then
-installs it as the run's barrier and keeps the old files as
+defaults to ``RUN_DIR/verification``). With ``--cap C`` the barrier certified is
+min(h_θ, C) (``learning.networks.capped_barrier``; ``auto``: ``CAP_AUTO``), written to
+``OUT/certificate-capped/`` with the capped barrier. With ``--refine R`` the
+counterexamples and undecided cells train a copy of the barrier for R rounds
+(``learning.certified_refinement``); the best certified round whose held-out sign
+accuracy is at least the run's is written to ``OUT/certificate-refined/`` with its
+certificate. ``--accept`` then installs the refined (or, without ``--refine``, the
+capped) barrier as the run's and keeps the old files as
 ``models/barrier_before_refinement.{json,pt}``.
 
 A composition root: it imports ``learning`` and ``verification``.
@@ -21,6 +24,7 @@ A composition root: it imports ``learning`` and ``verification``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
 import sys
 import time
@@ -28,7 +32,31 @@ from typing import Any
 
 from ..systems.base import axis_labels
 
-__all__ = ["certify_run"]
+__all__ = ["certify_run", "CAP_AUTO"]
+
+CAP_AUTO = 0.5
+"""``--cap auto``: the cap as this fraction of the margin h_θ is trained to keep on safe
+samples (``learning.training.BARRIER_MARGIN``, 0.02, so c = 0.01): above the neural
+look-ahead guard's margin (a quarter of it), and half of it left for the enclosures of
+ĥ on cells inside S."""
+
+
+def _cap(args: argparse.Namespace) -> float | None:
+    """The cap of ``--cap C|auto`` (units of h), None without it; a bad value raises."""
+    from learning.networks import check_cap
+    from learning.training import BARRIER_MARGIN
+    from solvers.exceptions import ProblemError
+
+    if args.cap is None:
+        return None
+    if str(args.cap).lower() == "auto":
+        return CAP_AUTO * BARRIER_MARGIN
+    try:
+        return check_cap(float(args.cap))
+    except ValueError as err:
+        raise ProblemError(
+            f"--cap must be a float > 0 (units of h) or auto, got {args.cap!r}"
+        ) from err
 
 
 def _model_error(args: argparse.Namespace, run: Any) -> tuple[float, str | None]:
@@ -59,6 +87,7 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
     xb, ub, v_max = verification_box(args, run)
     out = args.out or (args.run_dir / "verification")
     try:
+        cap = _cap(args)
         eps, source = _model_error(args, run)
         # the branch-and-bound's options given on the command line; CertifySettings
         # holds their defaults
@@ -66,6 +95,7 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
             "back_substitution": args.back_substitution,
             "order": args.order,
             "batch": args.cells_per_round,
+            "split": args.split,
         }
         settings = CertifySettings(
             **{k: v for k, v in given.items() if v is not None},
@@ -76,6 +106,9 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
         )
     except (SafeFilterError, ValueError) as err:
         print(f"safefilter verify --certify: {err}", file=sys.stderr)
+        return 2
+    if args.accept and args.refine <= 0 and cap is None:
+        print("safefilter verify: --accept needs --refine or --cap", file=sys.stderr)
         return 2
     labels = system_labels(system)
     executor = None if args.executor == "serial" else executor_options(args)
@@ -99,24 +132,40 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
             source=RunModels(args.run_dir, share_dynamics=False) if h is run.barrier else None,
         )
 
+    from learning.checkpoints import save_network
+    from learning.networks import capped_barrier
+
+    barrier = run.barrier
+    if cap is not None:
+        try:
+            barrier = capped_barrier(run.barrier, cap)
+        except SafeFilterError as err:
+            print(f"safefilter verify --cap: {err}", file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     try:
-        cert = certify(run.barrier)
+        cert = certify(barrier)
     except SafeFilterError as err:
         print(f"safefilter verify --certify: {err}", file=sys.stderr)
         return 2
-    paths = cert.write(out / "certificate")
+    cdir = out / ("certificate" if cap is None else "certificate-capped")
+    if cap is not None:
+        cert = dataclasses.replace(
+            cert, extra={**cert.extra, "barrier": {"cap": cap, "capped_from": str(args.run_dir)}}
+        )
+    paths = cert.write(cdir)
+    if cap is not None:
+        save_network(barrier, cdir / "barrier", info={"capped_from": str(args.run_dir), "cap": cap})
     seconds = time.perf_counter() - t0
-    print(f"safefilter verify {args.run_dir} --certify ({system.name}): {seconds:.1f} s")
+    capped = "" if cap is None else f", h = min(h_θ, {cap:g})"
+    print(f"safefilter verify {args.run_dir} --certify ({system.name}{capped}): {seconds:.1f} s")
     print(cert.summary())
     print(f"wrote {paths['json']}, {paths['html']}")
     if args.refine <= 0:
         if args.accept:
-            print("safefilter verify: --accept needs --refine", file=sys.stderr)
-            return 2
+            _install(args.run_dir / "models", cdir / "barrier")
         return 0
     from learning.certified_refinement import certified_refinement
-    from learning.checkpoints import save_network
 
     try:
         d = load_dataset(args.run_dir / "data" / "D_h.npz")
@@ -129,7 +178,7 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
     barrier_eps = _find(run.config, "barrier_eps")
     weights = _find(run.config, "barrier_weights")
     res = certified_refinement(
-        run.barrier,
+        barrier,
         run.dynamics,
         phi,
         certify,
@@ -158,15 +207,17 @@ def certify_run(args: argparse.Namespace, run: Any) -> int:
     )
     print(f"kept round {res.best_round}: {res.certificate.verdict()}; wrote {rdir}")
     if args.accept:
-        if res.best_round == 0:
+        if res.best_round == 0 and cap is None:
             print("--accept: no round improved on the run's barrier; the run is unchanged")
             return 0
-        models = args.run_dir / "models"
-        for suffix in (".json", ".pt"):
-            shutil.copy2(models / f"barrier{suffix}", models / f"barrier_before_refinement{suffix}")
-            shutil.copy2(rdir / f"barrier{suffix}", models / f"barrier{suffix}")
-        print(
-            f"--accept: installed the refined barrier in {models} "
-            "(the old one: barrier_before_refinement.*)"
-        )
+        _install(args.run_dir / "models", rdir / "barrier")
     return 0
+
+
+def _install(models: Any, stem: Any) -> None:
+    """Copy the checkpoint ``stem.{json,pt}`` over ``models/barrier.*``, the old files kept
+    as ``models/barrier_before_refinement.*``."""
+    for suffix in (".json", ".pt"):
+        shutil.copy2(models / f"barrier{suffix}", models / f"barrier_before_refinement{suffix}")
+        shutil.copy2(stem.with_suffix(suffix), models / f"barrier{suffix}")
+    print(f"--accept: installed {stem.name} in {models} (the old one: barrier_before_refinement.*)")

@@ -5,7 +5,7 @@
     safefilter verify RUN_DIR [--resolution N | --samples K] [--out DIR] [--refine ROUNDS]
                               [--executor {serial,local,ray} [--address A] [--workers N]]
     safefilter verify RUN_DIR --certify [--budget-s S] [--model-error EPS|auto]
-                              [--refine ROUNDS] [--accept]
+                              [--cap C|auto] [--refine ROUNDS] [--accept]
 
 Loads the run with ``learning.checkpoints.load_run``, checks h_θ with F_θ and the
 learned φ over the system's state box and the input set's bounding box, both
@@ -110,10 +110,17 @@ def build_parser() -> argparse.ArgumentParser:
         "quantile of F's one-step error on held-out D_F",
     )
     c.add_argument(
+        "--cap",
+        metavar="C|auto",
+        help="certify the capped barrier h = min(h_θ, C) (units of h; same safe set; where "
+        "h_θ ≥ C the condition is proven from h_θ's value alone); 'auto': half the margin "
+        "h_θ is trained to keep on safe samples; written to OUT/certificate-capped",
+    )
+    c.add_argument(
         "--accept",
         action="store_true",
-        help="with --certify --refine: replace the run's barrier by the refined one "
-        "(the old one is kept as models/barrier_before_refinement.*)",
+        help="with --certify --refine or --cap: replace the run's barrier by the refined or "
+        "capped one (the old one is kept as models/barrier_before_refinement.*)",
     )
     c.add_argument("--max-cells", type=int, default=2_000_000, help="cells bounded at most")
     c.add_argument(
@@ -126,7 +133,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--order",
         choices=("gap", "volume"),
-        help="split first the cells closest to a proof (gap, the default) or the largest (volume)",
+        help="split first the cells closest to a proof (gap) or the largest (volume); "
+        "default: volume for a capped barrier, else gap",
+    )
+    c.add_argument(
+        "--split",
+        choices=("smear", "widest"),
+        help="halve an undecided cell across the direction h changes most along (smear) or "
+        "along its widest side (widest); default: smear for a capped barrier, else widest",
     )
     c.add_argument(
         "--cells-per-round",
@@ -259,8 +273,12 @@ def main(argv: list[str] | None = None) -> int:
         from .certify_run import certify_run
 
         return certify_run(args, run)
-    if args.accept:
-        print("safefilter verify: --accept needs --certify and --refine", file=sys.stderr)
+    if args.accept or args.cap is not None:
+        print(
+            "safefilter verify: --accept and --cap need --certify "
+            "(--accept with --refine or --cap)",
+            file=sys.stderr,
+        )
         return 2
     system = run.system
     dynamics = _SharedDynamics(run.dynamics)

@@ -20,6 +20,7 @@ and ``max ‖a‖₂`` over the enclosures.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -49,7 +50,10 @@ class CellBounds:
     p : (N, m)
         ∂h/∂u.
     F : (N, n)
+        (−∞, ∞) on the cells where h is constant (a zero Jacobian enclosure), whose q
+        needs neither F nor φ, and on those ``dynamics_on`` leaves out.
     phi : (N, m)
+        As F.
     gamma_h : (N,)
     q : (N,)
         Including the model-error term ε‖∂h/∂x‖ in its upper end.
@@ -120,6 +124,33 @@ def _gamma_bounds(gamma: Any, h: Pair) -> Pair:
     return iv.widen(g * h[0], g * h[1])
 
 
+def _dynamics_bounds(
+    F: Callable[[Any, Any], Any],
+    phi: Callable[[Any, Any], Any],
+    lo: torch.Tensor,
+    hi: torch.Tensor,
+    rows: torch.Tensor,
+    n: int,
+) -> tuple[Pair, Pair]:
+    """Enclosures of F (N, n) and φ (N, m) over the boxes ``rows`` of [lo, hi] (N, d);
+    (−∞, ∞) on the other boxes."""
+    n_boxes, d = lo.shape
+    m = d - n
+    F_lo = torch.full((n_boxes, n), -math.inf, dtype=torch.float64, device=lo.device)
+    phi_lo = torch.full((n_boxes, m), -math.inf, dtype=torch.float64, device=lo.device)
+    F_hi, phi_hi = -F_lo, -phi_lo
+    if len(rows):
+        sub_lo, sub_hi = lo[rows], hi[rows]
+        x = Jet.variables(sub_lo[:, :n], sub_hi[:, :n], 0, d)
+        u = Jet.variables(sub_lo[:, n:], sub_hi[:, n:], n, d)
+        Jet.with_radius([x, u], d)
+        Fj = _rows(F(x, u), len(rows), n, "F(x, u)")
+        phij = _rows(phi(x, u), len(rows), m, "phi(x, u)")
+        F_lo[rows], F_hi[rows] = Fj.lo, Fj.hi
+        phi_lo[rows], phi_hi[rows] = phij.lo, phij.hi
+    return (F_lo, F_hi), (phi_lo, phi_hi)
+
+
 def bound_icbf(
     h: Callable[[Any, Any], Any],
     F: Callable[[Any, Any], Any],
@@ -129,6 +160,7 @@ def bound_icbf(
     gamma: Any = 1.0,
     model_error: float = 0.0,
     back_substitution: int = MAX_DEPTH,
+    dynamics_on: Callable[[Pair], torch.Tensor] | None = None,
 ) -> CellBounds:
     """Enclosures of h, ∂h/∂x, p, F, φ, γ(h), q over the boxes.
 
@@ -148,11 +180,14 @@ def bound_icbf(
     back_substitution : int
         Links (layers) each Linear layer's output is back-substituted through
         (``verification.bounds.backsub``); 0 keeps the forward affine bounds only.
+    dynamics_on : callable, optional
+        Given h's enclosure ``(lo, hi)`` (N,), a boolean mask (N,) of the boxes F and φ
+        are worth bounding on; on the others (where h is not constant) F, φ and q are
+        (−∞, ∞). None: every box.
     """
     register_rules()
     boxes = boxes.to(torch.float64)
     n_boxes, _, d = boxes.shape
-    m = d - n
     lo, hi = boxes[:, 0], boxes[:, 1]
     x = Jet.variables(lo[:, :n], hi[:, :n], 0, d)
     u = Jet.variables(lo[:, n:], hi[:, n:], n, d)
@@ -161,17 +196,29 @@ def bound_icbf(
     # box centres (verification.bounds.jet.apply_rule), the outputs' included.
     with torch.no_grad(), depth(back_substitution), iv.flush_subnormals():
         hj = _scalar(h(x, u), n_boxes, "h(x, u)")
-        Fj = _rows(F(x, u), n_boxes, n, "F(x, u)")
-        phij = _rows(phi(x, u), n_boxes, m, "phi(x, u)")
-    if hj.jlo is None or hj.jhi is None:
-        raise UnsupportedOperation("h(x, u): its Jacobian was not propagated")
-    h_b, F_b, phi_b = (hj.lo, hj.hi), (Fj.lo, Fj.hi), (phij.lo, phij.hi)
+        if hj.jlo is None or hj.jhi is None:
+            raise UnsupportedOperation("h(x, u): its Jacobian was not propagated")
+        # Where h is constant on a cell (a zero Jacobian enclosure, as where a capped
+        # barrier sits at its cap), a·F + p·φ = 0 exactly and q = −γ(h) needs neither F
+        # nor φ: they are bounded on the other cells only.
+        flat = ((hj.jlo == 0) & (hj.jhi == 0)).all(-1)
+        wanted = ~flat
+        if dynamics_on is not None:
+            wanted = wanted & torch.as_tensor(dynamics_on((hj.lo, hj.hi)), dtype=torch.bool)
+        rest = torch.nonzero(wanted)[:, 0]
+        F_b, phi_b = _dynamics_bounds(F, phi, lo, hi, rest, n)
+    h_b = (hj.lo, hj.hi)
     a = (hj.jlo[:, :n], hj.jhi[:, :n])
     p = (hj.jlo[:, n:], hj.jhi[:, n:])
     g = _gamma_bounds(gamma, h_b)
-    aF = idot(a[0], a[1], F_b[0], F_b[1])
-    pphi = idot(p[0], p[1], phi_b[0], phi_b[1])
-    s_lo, s_hi = iv.widen(aF[0] + pphi[0] + g[0], aF[1] + pphi[1] + g[1])
+    # a·F + p·φ: 0 where h is constant, unbounded where F and φ were not bounded
+    lie_lo = torch.where(flat, 0.0, -math.inf).to(torch.float64)
+    lie_hi = -lie_lo
+    if len(rest):
+        aF = idot(a[0][rest], a[1][rest], F_b[0][rest], F_b[1][rest])
+        pphi = idot(p[0][rest], p[1][rest], phi_b[0][rest], phi_b[1][rest])
+        lie_lo[rest], lie_hi[rest] = aF[0] + pphi[0], aF[1] + pphi[1]
+    s_lo, s_hi = iv.widen(lie_lo + g[0], lie_hi + g[1])
     q_lo, q_hi = -s_hi, -s_lo
     a_norm = torch.sqrt((iv.magnitude(*a) ** 2).sum(-1)) * (1 + 8 * iv.UNIT_ROUNDOFF)
     p_norm = torch.sqrt((iv.mignitude(*p) ** 2).sum(-1)) * (1 - 8 * iv.UNIT_ROUNDOFF)

@@ -83,10 +83,18 @@ def _scale(jlo: torch.Tensor, jhi: torch.Tensor, c: torch.Tensor) -> tuple[Any, 
 
 
 def _apply_derivative(x: Jet, dlo: torch.Tensor, dhi: torch.Tensor, lo: Any, hi: Any) -> Jet:
-    """y = f(x) elementwise with f′ ∈ [dlo, dhi]: J_y = f′ · J_x."""
+    """y = f(x) elementwise with f′ ∈ [dlo, dhi]: J_y = f′ · J_x.
+
+    Where f′ = 0 exactly (f constant on the box, as a clamp past its bound), J_y = 0
+    exactly, whatever the enclosure of J_x: the product of 0 and a real number is 0
+    with no rounding, so it is not widened. Exact zeros let ``bound_icbf`` see a
+    constant h."""
     if x.jlo is None or x.jhi is None:
         return Jet(lo, hi)
     jlo, jhi = iv.imul(dlo[..., None], dhi[..., None], x.jlo, x.jhi)
+    constant = ((dlo == 0) & (dhi == 0))[..., None]
+    if bool(constant.any()):
+        jlo, jhi = jlo.masked_fill(constant, 0.0), jhi.masked_fill(constant, 0.0)
     return Jet(lo, hi, jlo, jhi)
 
 
