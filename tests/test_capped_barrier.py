@@ -5,6 +5,7 @@ certified from h's value alone."""
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -39,6 +40,17 @@ def _points(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     z = 4 * torch.rand(count, N + M, generator=g) - 2
     return z[:, :N], z[:, N:]
+
+
+def _capped_at_median(count: int, seed: int) -> tuple[Any, Any, float, Any, Any, Any]:
+    """``(h, hc, c, x, u, raw)``: a float64 random barrier h, hc = min(h, c) with c the
+    median of h over its positive values at ``count`` points (x, u), and raw = h(x, u)."""
+    h = float64_copy(_barrier(4))
+    x, u = _points(count, seed)
+    with torch.no_grad():
+        raw = h(x.double(), u.double())
+    c = float(raw[raw > 0].quantile(0.5))
+    return h, capped_barrier(h, c), c, x, u, raw
 
 
 def test_the_cap_is_the_minimum_and_keeps_the_sign_and_the_original() -> None:
@@ -118,12 +130,7 @@ class _Counting(torch.nn.Module):
 def test_bounds_of_cells_at_the_cap_are_exact_and_skip_the_dynamics() -> None:
     """On cells where ĥ ≥ c throughout, p = ∂h/∂x = 0 and q = −γc exactly, with F and φ not
     bounded there; on the other cells the enclosures are those bounded alone."""
-    h = float64_copy(_barrier(4))
-    x, u = _points(20000, 5)
-    with torch.no_grad():
-        raw = h(x.double(), u.double())
-    c = float(raw[raw > 0].quantile(0.5))
-    hc = capped_barrier(h, c)
+    h, hc, c, x, u, raw = _capped_at_median(20000, 5)
     # small cells around the highest points and around points where ĥ ≈ c/2
     top, mid = torch.argsort(raw)[-16:], torch.argsort((raw - c / 2).abs())[:16]
     centres = torch.cat([x, u], 1).double()[torch.cat([top, mid])]
@@ -182,12 +189,7 @@ def test_a_capped_barrier_cells_gap_is_also_its_distance_to_the_cap() -> None:
     the condition's gap, or γ(c − min h) to the cap (``classify_cells``)."""
     from verification.branch_and_bound import CellRule, _cap_of, classify_cells
 
-    h = float64_copy(_barrier(4))
-    x, u = _points(4000, 8)
-    with torch.no_grad():
-        raw = h(x.double(), u.double())
-    c = float(raw[raw > 0].quantile(0.5))
-    hc = capped_barrier(h, c)
+    h, hc, c, x, u, raw = _capped_at_median(4000, 8)
     assert _cap_of(hc) == c and _cap_of(h) is None
     centres = torch.cat([x, u], 1).double()[torch.argsort((raw - c).abs())[:24]]
     boxes = torch.stack([centres - 0.02, centres + 0.02], 1)
@@ -225,12 +227,7 @@ def test_a_capped_barrier_bounds_the_dynamics_only_where_h_is_resolved() -> None
     the condition."""
     from verification.branch_and_bound import CERTIFIED, CellRule, classify_cells
 
-    h = float64_copy(_barrier(4))
-    x, u = _points(4000, 10)
-    with torch.no_grad():
-        raw = h(x.double(), u.double())
-    c = float(raw[raw > 0].quantile(0.5))
-    hc = capped_barrier(h, c)
+    h, hc, c, x, u, raw = _capped_at_median(4000, 10)
     centres = torch.cat([x, u], 1).double()[torch.argsort((raw - c / 2).abs())[:32]]
     half = torch.where(torch.arange(32) < 16, 0.001, 0.5).to(torch.float64)[:, None]
     boxes = torch.stack([centres - half, centres + half], 1)
