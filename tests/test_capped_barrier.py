@@ -173,6 +173,8 @@ def test_a_capped_barrier_certificate_is_sound_and_proves_more() -> None:
     st = CertifySettings(progress=False, max_cells=3000, initial_cells=256)
     plain = certify_icbf(h, F, phi, *box, settings=st, **kw)
     capped = certify_icbf(capped_barrier(h, c), F, phi, *box, settings=st, **kw)
+    assert "h = min(h_raw, " in " ".join(capped.assumptions)
+    assert not any("capped" in a for a in plain.assumptions)
     # measured: 0.039 against 0.011 (this random barrier's condition fails on much of S)
     assert capped.certified_fraction > 2 * plain.certified_fraction > 0
     cells = torch.as_tensor(capped.cells[capped.status == "certified"])

@@ -546,4 +546,5 @@ def certify_icbf(
         },
         names=tuple(s.names) if s.names is not None else None,
         counterexamples_labelled_safe=labelled_safe,
+        barrier_cap=cap,
     )

@@ -67,7 +67,10 @@ class Certificate:
         The box X × U, arrays (n + m,).
     search : dict
         How the branch-and-bound ran: its order, cells a round, first grid, depth of
-        back-substitution and falsification points (``CertifySettings``).
+        back-substitution, falsification points and split (``CertifySettings``).
+    barrier_cap : float, optional
+        The cap c of a capped barrier h = min(ĥ, c) (``BarrierNet.cap``), named in the
+        assumptions.
     """
 
     cells: np.ndarray
@@ -89,6 +92,7 @@ class Certificate:
     names: tuple[str, ...] | None = None
     counterexamples_labelled_safe: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    barrier_cap: float | None = None
 
     # -- fractions -------------------------------------------------------------------
     def _volume_of(self, name: str) -> float:
@@ -172,6 +176,12 @@ class Certificate:
             out.append(f"the true dynamics are within {self.model_error:g} of F (eps: {src})")
         else:
             out.append("the dynamics are exactly F (no model error)")
+        if self.barrier_cap is not None:
+            c = f"{self.barrier_cap:g}"
+            out.append(
+                f"h is capped: h = min(h_raw, {c}), the same S = {{h_raw >= 0}}; where "
+                f"h_raw >= {c} on a cell, h is the constant {c} and q = -gamma({c})"
+            )
         return out
 
     def verdict(self) -> str:
