@@ -16,7 +16,6 @@ network 2π-periodic in them.
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import torch
@@ -28,6 +27,7 @@ from torch.overrides import (
 )
 
 from safefilter.torch_models import jvp
+from solvers._validate import as_positive_float
 from solvers.exceptions import ProblemError
 
 __all__ = [
@@ -411,21 +411,9 @@ class BarrierNet(nn.Module):
 
 
 def check_cap(cap: Any) -> float | None:
-    """``cap`` as a float c > 0 (units of h), or None for no cap; anything else raises."""
-    if cap is None:
-        return None
-    try:
-        c = float(cap)
-    except (TypeError, ValueError) as err:
-        raise ProblemError(
-            f"cap must be a finite float > 0 (units of h) or None, got {cap!r}"
-        ) from err
-    if not (math.isfinite(c) and c > 0):
-        raise ProblemError(
-            f"cap must be a finite float > 0 (units of h) or None, got {cap!r}: a cap ≤ 0 "
-            "would change the safe set {h ≥ 0}"
-        )
-    return c
+    """``cap`` as a finite float c > 0 (units of h; a cap ≤ 0 would change the safe set
+    {h ≥ 0}), or None for no cap; anything else raises ProblemError naming ``cap``."""
+    return None if cap is None else as_positive_float("cap", cap, "units of h")
 
 
 def capped_barrier(barrier: BarrierNet, cap: float | None) -> BarrierNet:

@@ -245,8 +245,9 @@ def classify_cells(
 def _resolved(cap: float) -> Callable[[Any], torch.Tensor]:
     """For a capped barrier: bound F and φ only on cells where h's enclosure is narrower
     than the cap c. On a wider one γ(h) alone is uncertain by more than γ(c), the margin
-    the condition has inside S, so its proof would fail there and F and φ would cost the
-    cell three times its h; such a cell is split until h is resolved or h ≥ c on it."""
+    the condition has inside S, so its proof would rarely succeed there, and F and φ
+    would cost the cell about three times its h; such a cell is split until h is
+    resolved or h ≥ c on it."""
     return lambda hb: (hb[1] - hb[0]) < cap
 
 

@@ -45,18 +45,12 @@ def _cap(args: argparse.Namespace) -> float | None:
     """The cap of ``--cap C|auto`` (units of h), None without it; a bad value raises."""
     from learning.networks import check_cap
     from learning.training import BARRIER_MARGIN
-    from solvers.exceptions import ProblemError
 
     if args.cap is None:
         return None
     if str(args.cap).lower() == "auto":
         return CAP_AUTO * BARRIER_MARGIN
-    try:
-        return check_cap(float(args.cap))
-    except ValueError as err:
-        raise ProblemError(
-            f"--cap must be a float > 0 (units of h) or auto, got {args.cap!r}"
-        ) from err
+    return check_cap(args.cap)
 
 
 def _model_error(args: argparse.Namespace, run: Any) -> tuple[float, str | None]:
