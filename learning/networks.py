@@ -10,12 +10,18 @@ Normalization lives inside each module as buffers (saved in its state dict):
 inputs are standardized with the training data's mean and standard deviation,
 outputs are de-standardized, so a caller never sees normalized values. State
 coordinates listed in ``angle_indices`` enter as (cos, sin), which makes every
-network 2π-periodic in them.
+network 2π-periodic in them. The standard deviation a feature is divided by is at least
+``FEATURE_STD_FLOOR`` times the feature's range: 2 for a cos or a sin, and, given
+``FeatureSpans``, the state box's width for a coordinate and the input box's for an
+input. Dividing a feature that hardly moves in the data (the cos of an angle that stays
+near 0, a yaw rate the expert never excites: spread ~1e-4) by its own spread would
+multiply every change of it, and every rounding error carried along it, by ~1e4.
 """
 
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -30,7 +36,22 @@ from safefilter.torch_models import jvp
 from solvers._validate import as_positive_float
 from solvers.exceptions import ProblemError
 
+FEATURE_STD_FLOOR = 0.0025
+"""Least standard deviation a feature is standardized with, as a fraction of its range."""
+
+
+@dataclass(frozen=True)
+class FeatureSpans:
+    """The ranges of the raw coordinates: ``state`` (n,) the state box's widths, ``input``
+    (m,) the input box's (units of x and u); the floors of the standardization."""
+
+    state: tuple[float, ...]
+    input: tuple[float, ...]
+
+
 __all__ = [
+    "FEATURE_STD_FLOOR",
+    "FeatureSpans",
     "MLP",
     "DynamicsNet",
     "PolicyNet",
@@ -143,10 +164,33 @@ class _Features(nn.Module):
             parts += [-torch.sin(a) * va, torch.cos(a) * va]
         return self(x), torch.cat(parts, dim=-1) / self.std
 
-    def fit(self, x: torch.Tensor, u: torch.Tensor | None = None) -> None:
+    def fit(
+        self, x: torch.Tensor, u: torch.Tensor | None = None, spans: FeatureSpans | None = None
+    ) -> None:
+        """Mean and standard deviation of the raw features of x (N, n)[, u (N, m)]; the
+        deviation at least 1e-6 and ``FEATURE_STD_FLOOR`` times the feature's range (2
+        for cos and sin; with ``spans``, the box's width for a coordinate or an input)."""
         z = self.raw(x, u)
+        rng = torch.zeros(z.shape[1], dtype=z.dtype, device=z.device)
+        first = len(self.plain)
+        rng[first : first + 2 * len(self.angle_indices)] = 2.0
+        if spans is not None:
+            state = torch.as_tensor(spans.state, dtype=z.dtype, device=z.device)
+            if state.shape != (self.state_dim,):
+                raise ProblemError(
+                    f"spans.state must hold {self.state_dim} widths, got {tuple(state.shape)}"
+                )
+            rng[:first] = state.index_select(0, self.plain)
+            if u is not None:
+                inp = torch.as_tensor(spans.input, dtype=z.dtype, device=z.device)
+                if inp.shape != (self.input_dim,):
+                    raise ProblemError(
+                        f"spans.input must hold {self.input_dim} widths, got {tuple(inp.shape)}"
+                    )
+                rng[first + 2 * len(self.angle_indices) :] = inp
+        floor = torch.clamp(FEATURE_STD_FLOOR * rng, min=1e-6)
         self.mean.copy_(z.mean(0))
-        self.std.copy_(z.std(0).clamp(min=1e-6))
+        self.std.copy_(torch.maximum(z.std(0), floor))
 
 
 def _check_batch(name: str, t: torch.Tensor, dim: int) -> None:
@@ -182,10 +226,17 @@ class DynamicsNet(nn.Module):
         _check_batch("u", u, self.input_dim)
         return self.out_mean + self.out_std * self.mlp(self.features(x, u))
 
-    def fit_normalization(self, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor) -> None:
-        """Standardize with samples x (N,n), u (N,m) and ẋ estimates (N,n)."""
+    def fit_normalization(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        xdot: torch.Tensor,
+        spans: FeatureSpans | None = None,
+    ) -> None:
+        """Standardize with samples x (N,n), u (N,m) and ẋ estimates (N,n) (``spans``:
+        the floors of ``_Features.fit``)."""
         with torch.no_grad():
-            self.features.fit(x, u)
+            self.features.fit(x, u, spans)
             self.out_mean.copy_(xdot.mean(0))
             self.out_std.copy_(xdot.std(0).clamp(min=1e-6))
 
@@ -351,10 +402,13 @@ class PolicyNet(nn.Module):
             )
         return soft_knee_saturation(z, self.saturation, self.saturation_knee)
 
-    def fit_normalization(self, x: torch.Tensor, u: torch.Tensor) -> None:
-        """Standardize with expert states x (N,n) and inputs u (N,m)."""
+    def fit_normalization(
+        self, x: torch.Tensor, u: torch.Tensor, spans: FeatureSpans | None = None
+    ) -> None:
+        """Standardize with expert states x (N,n) and inputs u (N,m) (``spans``: the
+        floors of ``_Features.fit``)."""
         with torch.no_grad():
-            self.features.fit(x)
+            self.features.fit(x, None, spans)
             self.out_mean.copy_(u.mean(0))
             self.out_std.copy_(u.std(0).clamp(min=1e-6))
 
@@ -399,10 +453,17 @@ class BarrierNet(nn.Module):
         h = self.out_scale * self.mlp(self.features(x, u))[:, 0]
         return h if self.cap is None else torch.clamp(h, max=self.cap)
 
-    def fit_normalization(self, x: torch.Tensor, u: torch.Tensor, scale: float = 1.0) -> None:
-        """Standardize with samples x (N,n), u (N,m); ``scale`` sets the units of h."""
+    def fit_normalization(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        scale: float = 1.0,
+        spans: FeatureSpans | None = None,
+    ) -> None:
+        """Standardize with samples x (N,n), u (N,m); ``scale`` sets the units of h
+        (``spans``: the floors of ``_Features.fit``)."""
         with torch.no_grad():
-            self.features.fit(x, u)
+            self.features.fit(x, u, spans)
             self.out_scale.fill_(float(scale))
 
     def architecture(self) -> dict[str, Any]:

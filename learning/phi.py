@@ -69,6 +69,12 @@ class LearnedPhi(nn.Module):
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         if self.simple:
             return -self.gain * (u - self.policy(x))
-        f = self.dynamics(x, u)
+        return self.with_flow(x, u, self.dynamics(x, u))
+
+    def with_flow(self, x: torch.Tensor, u: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """φ(x, u) given f = F(x, u) (N, n) of this module's ``dynamics``, already
+        computed (the verifier's bounds reuse F's enclosure this way)."""
+        if self.simple:
+            return -self.gain * (u - self.policy(x))
         pi, dpi = policy_derivative(self.policy, x, f)
         return dpi - self.gain * (u - pi)

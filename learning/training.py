@@ -34,7 +34,7 @@ from .checkpoints import load_network, save_network
 from .data import angle_indices, load_dataset, rng_for
 from .fitting import TrainingLog, fit, seed_everything, select_device, split_indices, to_tensor
 from .losses import barrier_loss, one_step_loss, rk4_torch
-from .networks import BarrierNet, DynamicsNet, PolicyNet
+from .networks import BarrierNet, DynamicsNet, FeatureSpans, PolicyNet
 from .phi import LearnedPhi
 from .presets import Preset, TrainSettings, get_preset
 from .shaping import structured_target
@@ -44,6 +44,7 @@ __all__ = [
     "train_policy",
     "train_barrier",
     "sign_accuracy",
+    "feature_spans",
     "train_all",
 ]
 
@@ -72,8 +73,10 @@ def train_dynamics(
     seed: int = 0,
     device: torch.device | str | None = None,
     progress: bool = True,
+    spans: FeatureSpans | None = None,
 ) -> tuple[DynamicsNet, TrainingLog]:
-    """Fit F_θ to D_F (``states`` (N, K+1, n), ``inputs`` (N, K, m), optional ``valid``)."""
+    """Fit F_θ to D_F (``states`` (N, K+1, n), ``inputs`` (N, K, m), optional ``valid``);
+    ``spans`` floors the standardization (``feature_spans``)."""
     device = select_device(device)
     states, inputs = np.asarray(data["states"]), np.asarray(data["inputs"])
     if states.ndim != 3 or inputs.ndim != 3 or states.shape[1] != inputs.shape[1] + 1:
@@ -99,7 +102,7 @@ def train_dynamics(
     xv, uv, xnv = pairs(val_tr)
     seed_everything(seed)
     model = DynamicsNet(n, m, angle_indices=angles).to(device)
-    model.fit_normalization(x, u, (xn - x) / dt)
+    model.fit_normalization(x, u, (xn - x) / dt, spans)
     scale = (xn - x).std(0).clamp(min=1e-6)
 
     def scaled(z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -163,6 +166,7 @@ def train_policy(
     progress: bool = True,
     input_radius: float | None = None,
     saturation_priority: tuple[int, ...] = (),
+    spans: FeatureSpans | None = None,
 ) -> tuple[PolicyNet, TrainingLog]:
     """Fit π_θ to D_c (``states`` (N, n), ``inputs`` (N, m), ``trajectory`` (N,)).
 
@@ -171,6 +175,7 @@ def train_policy(
     (untouched below ``policy_saturation_knee`` of that radius), the
     ``saturation_priority`` inputs first where given and
     ``settings.policy_saturation_priority`` (``learning.networks.priority_saturation``).
+    ``spans`` floors the standardization (``feature_spans``).
     """
     device = select_device(device)
     states, inputs = np.asarray(data["states"]), np.asarray(data["inputs"])
@@ -202,7 +207,7 @@ def train_policy(
         saturation=sat,
         **_saturation_shape(settings, saturation_priority),
     ).to(device)
-    model.fit_normalization(x, u)
+    model.fit_normalization(x, u, spans)
     sigma: torch.Tensor = model.out_std
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
@@ -259,6 +264,7 @@ def train_barrier(
     progress: bool = True,
     margin: float = BARRIER_MARGIN,
     shaping: Any = None,
+    spans: FeatureSpans | None = None,
 ) -> tuple[BarrierNet, TrainingLog]:
     """Fit h_θ to D_h (``states``, ``inputs``, ``safe``) with the ICBF loss.
 
@@ -268,7 +274,7 @@ def train_barrier(
     ``settings.barrier_shaping · mean((h_θ − clip(target))²)``; safe pairs with a
     negative target (doomed: moving into an obstacle faster than they can stop) then
     take no hinge term, so the learned zero level set may bend inside the labels' safe
-    set as an ICBF's must.
+    set as an ICBF's must. ``spans`` floors the standardization (``feature_spans``).
     """
     device = select_device(device)
     states, inputs = np.asarray(data["states"]), np.asarray(data["inputs"])
@@ -317,7 +323,7 @@ def train_barrier(
         activation=settings.barrier_activation,
         angle_indices=angles,
     ).to(device)
-    model.fit_normalization(x_all[tr], u_all[tr])
+    model.fit_normalization(x_all[tr], u_all[tr], spans=spans)
 
     def loss_on(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         x_b, u_b = x_all[idx], u_all[idx]
@@ -386,6 +392,16 @@ def train_barrier(
 
 
 # ----------------------------------------------------------------------------- all
+def feature_spans(system: Any) -> FeatureSpans:
+    """The widths of the system's state box and of its input set's bounding box, the
+    ranges the networks' standardization is floored by (``learning.networks``)."""
+    xb, ub = system.state_box(), system.input_set.bounding_box()
+    return FeatureSpans(
+        tuple(float(w) for w in np.asarray(xb.hi) - np.asarray(xb.lo)),
+        tuple(float(w) for w in np.asarray(ub.hi) - np.asarray(ub.lo)),
+    )
+
+
 def train_all(
     run_dir: Path | str,
     system: Any,
@@ -406,6 +422,7 @@ def train_all(
     data_dir, model_dir = run_dir / "data", run_dir / "models"
     dev = select_device(device)
     angles = angle_indices(system)
+    spans = feature_spans(system)
     ev, ts = preset.evaluation, preset.train
     n, m = system.state_dim, system.input_dim
     summary: dict[str, Any] = {"device": str(dev)}
@@ -419,7 +436,14 @@ def train_all(
     dynamics = cached("dynamics")
     if dynamics is None:
         dynamics, log = train_dynamics(
-            load_dataset(data_dir / "D_F"), preset.data.dt, ts, angles, seed, dev, progress
+            load_dataset(data_dir / "D_F"),
+            preset.data.dt,
+            ts,
+            angles,
+            seed,
+            dev,
+            progress,
+            spans=spans,
         )
         log.write(model_dir)
         save_network(dynamics, model_dir / "dynamics", {"training": log.summary()})
@@ -438,6 +462,7 @@ def train_all(
             progress,
             float(system.input_set.radius),
             tuple(getattr(system, "saturation_priority", ())),
+            spans=spans,
         )
         log.write(model_dir)
         augmentation = {
@@ -474,6 +499,7 @@ def train_all(
             )
             if ts.barrier_shaping > 0
             else None,
+            spans=spans,
         )
         test = load_dataset(data_dir / "D_h_test")
         acc = sign_accuracy(barrier, test["states"], test["inputs"], test["safe"])

@@ -217,7 +217,8 @@ class ICBFFilter:
     certified_region : CertifiedRegion or None
         The certified cells of a barrier certificate (``safefilter.CertifiedRegion``,
         from ``verification.certify_icbf`` or a ``certificate.json``): each result's
-        ``certified`` says whether the step's (x, u) lies in one of them; None leaves
+        ``certified`` says whether the step's (x, u) lies in one of them and in S
+        (every barrier row h ≥ 0), where the certificate's proof holds; None leaves
         ``certified`` None.
     state_dim, input_dim : int or None
         n and m, checked on every call before any model runs; None: those of a
@@ -546,7 +547,9 @@ class ICBFFilter:
         u_next, result = self._filter_step(x, u, law)
         region = self.certified_region
         if region is not None:
-            result = replace(result, certified=region.contains(x, u))
+            # the certificate's proof covers the points of its cells where h ≥ 0
+            inside = bool(np.all(np.asarray(result.h, dtype=float) >= 0))
+            result = replace(result, certified=inside and region.contains(x, u))
         return u_next, result
 
     def _filter_step(self, x: Any, u: Any, law: Any) -> tuple[np.ndarray, FilterResult]:

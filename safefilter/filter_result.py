@@ -35,7 +35,8 @@ class FilterResult:
     (``safefilter.guards``) changed the step; ``flags`` the fallbacks this step took
     (``FLAGS``; empty on a normal step), each explained in ``solution.message``;
     ``certified`` whether (x, u) lies in a certified cell of the filter's
-    ``certified_region`` (None without one).
+    ``certified_region`` and in S (every row of h ≥ 0), where the certificate's proof
+    holds (None without one).
     After a ``non-finite-input`` fallback no model was evaluated: ``h``, ``p`` and
     ``q`` are NaN, ``u_next`` and ``v`` are finite.
     """

@@ -241,6 +241,64 @@ def test_icbf_bounds_hold_for_a_learned_model_and_law() -> None:
     assert bool((pn >= b.p_norm_min[:, None]).all())
 
 
+def test_q_on_the_safe_part_of_a_box_leaves_out_gamma_of_negative_h() -> None:
+    """CellBounds.q_safe_hi bounds q at the sampled points of each box with h ≥ 0, is
+    −∞ on boxes outside S, and on a box across ∂S lies below q's upper end by γ·(0 − min
+    h), the part γ(h) < 0 adds outside S (γ = 2, up to rounding)."""
+    from safefilter.torch_models import icbf_pq_torch
+
+    torch.manual_seed(0)
+    n, m = 3, 2
+    h = randomize_normalization(BarrierNet(n, m, hidden=(16, 16), angle_indices=(2,)).double(), 1)
+    F = randomize_normalization(DynamicsNet(n, m, hidden=(16,), angle_indices=(2,)).double(), 2)
+    phi = lambda x, u: -10.0 * u  # noqa: E731
+    boxes = _boxes(n + m, 64, 0.02, seed=5)
+    with torch.no_grad():  # half of the boxes centred on points of ∂S
+        z = _boxes(n + m, 20_000, 0.0, seed=7)[:, 0]
+        near = z[h(z[:, :n], z[:, n:]).abs().argsort()[:32]]
+    boxes[:32] += (near - boxes[:32].mean(1))[:, None, :]
+    b = bound_icbf(float64_copy(h), float64_copy(F), phi, boxes, n, gamma=2.0)
+    k = 40
+    pts = _samples(boxes, k, seed=6).reshape(-1, n + m)
+    hv, _, q = icbf_pq_torch(h, F, phi, pts[:, :n], pts[:, n:], 2.0)
+    in_S = hv.reshape(64, k) >= 0
+    assert bool((q.reshape(64, k) <= b.q_safe_hi[:, None])[in_S].all())
+    assert bool((b.q_safe_hi <= b.q[1]).all())
+    assert bool((b.q_safe_hi[b.h[1] < 0] == -math.inf).all())
+    across = (b.h[0] < 0) & (b.h[1] >= 0)
+    assert int(across.sum()) >= 3
+    drop = (b.q[1] - b.q_safe_hi)[across]
+    torch.testing.assert_close(drop, -2.0 * b.h[0][across], rtol=1e-9, atol=1e-12)
+
+
+def test_a_learned_law_holding_F_is_bounded_from_F_s_own_enclosure() -> None:
+    """float64_copies keeps the F that φ holds one module; bound_icbf then bounds φ from
+    F's enclosure (LearnedPhi.with_flow) and gets exactly the enclosures of bounding F a
+    second time inside φ, and with_flow equals the law at points."""
+    from verification.bounds import float64_copies
+
+    torch.manual_seed(1)
+    n, m = 3, 2
+    h = randomize_normalization(BarrierNet(n, m, hidden=(16, 16), angle_indices=(2,)), 1)
+    F = randomize_normalization(DynamicsNet(n, m, hidden=(16,), angle_indices=(2,)), 2)
+    pi = randomize_normalization(PolicyNet(n, m, hidden=(16,), angle_indices=(2,)), 3)
+    h64, F64, phi64 = float64_copies((h, F, LearnedPhi(pi, F, 10.0)))
+    assert phi64.dynamics is F64 and F64 is not F and F64.mlp.net[0].weight.dtype == torch.float64
+    boxes = _boxes(n + m, 24, 0.05, seed=2)
+    calls: list[int] = []
+    F64.register_forward_hook(lambda *_: calls.append(1))
+    shared = bound_icbf(h64, F64, phi64, boxes, n, gamma=2.0)
+    assert len(calls) == 1
+    apart = bound_icbf(h64, F64, lambda x, u: phi64(x, u), boxes, n, gamma=2.0)
+    assert len(calls) == 3
+    for field in ("F", "phi", "q", "p", "dh_dx"):
+        for a, b in zip(getattr(shared, field), getattr(apart, field)):
+            assert torch.equal(a, b), field
+    pts = _samples(boxes, 4, seed=3).reshape(-1, n + m)
+    x, u = pts[:, :n], pts[:, n:]
+    assert torch.equal(phi64.with_flow(x, u, F64(x, u)), phi64(x, u))
+
+
 def test_model_error_raises_the_upper_end_of_q_by_eps_times_the_gradient_norm() -> None:
     h = mlp([3, 8, 1], torch.nn.Tanh, seed=0)
     hx = lambda x, u: h(torch.cat([x, u], -1))[:, 0]  # noqa: E731

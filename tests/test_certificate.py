@@ -296,14 +296,20 @@ def test_gap_and_volume_orders_end_at_the_same_cells() -> None:
     assert key(gap) == key(vol)
 
 
-def test_gap_order_certifies_more_within_a_cell_budget() -> None:
-    """On the disc with v_max = 0.2, the same small cell budget proves more volume when the
-    cells closest to a proof are split first than when the largest are."""
+def test_gap_order_goes_deep_where_the_volume_order_stays_level() -> None:
+    """On the disc with v_max = 0.2 and the same small cell budget, the gap order (the cells
+    closest to a proof first) reaches cells 2⁵ times smaller than any the volume order
+    (the largest first) reaches, which leaves its undecided cells within one halving of
+    each other, while the gap order leaves some 2⁵ times larger than its smallest."""
     kw = dict(gamma=GAMMA, v_max=0.2, budget_s=120)
     gap = _disc(settings=_settings(initial_cells=16, batch=8, max_cells=120, order="gap"), **kw)
     vol = _disc(settings=_settings(initial_cells=16, batch=8, max_cells=120, order="volume"), **kw)
     assert gap.out_of_budget and vol.out_of_budget
-    assert gap.certified_fraction > vol.certified_fraction
+    assert gap.volume.min() * 2**5 <= vol.volume.min()
+    open_vol = vol.volume[vol.status == "undecided"]
+    open_gap = gap.volume[gap.status == "undecided"]
+    assert open_vol.max() <= 2 * open_vol.min() * (1 + 1e-12)
+    assert open_gap.max() >= 2**5 * open_gap.min()
 
 
 def test_certified_region_agrees_with_status_at_and_survives_the_json(
@@ -342,9 +348,15 @@ def test_the_filter_reports_whether_its_point_is_certified() -> None:
         dt=0.05, gamma=GAMMA, mode="closed_form", certified_region=cert.certified_region(),
     )  # fmt: skip
     rng = np.random.default_rng(2)
-    for x, u in rng.uniform(-1.5, 1.5, (60, 2, 1)):
+    seen = set()
+    for x, u in rng.uniform(-1.5, 1.5, (200, 2, 1)):
         _, result = filt.step(x, u)
-        assert result.certified == (cert.status_at(x[None], u[None])[0] == "certified")
+        in_cell = cert.status_at(x[None], u[None])[0] == "certified"
+        in_S = 1 - x[0] ** 2 - u[0] ** 2 >= 0
+        assert result.certified == (in_cell and in_S)
+        seen.add((bool(in_cell), bool(in_S)))
+    # a certified cell across ∂S: its points outside S are not reported certified
+    assert (True, False) in seen and (True, True) in seen
     plain = sf.ICBFFilter(
         lambda x, u: np.asarray(u, float) * 1.0,
         sf.FunctionBarrier(lambda x, u: 1 - x[0] ** 2 - u[0] ** 2),

@@ -217,6 +217,59 @@ def test_policy_tangent_pass_matches_the_exact_jacobian(activation, saturation):
     torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-11)
 
 
+def test_standardization_floors_the_spread_of_quiet_features():
+    """A feature that barely moves in the data is standardized by FEATURE_STD_FLOOR times
+    its range, not by its own spread: cos and sin (range 2) always, a plain coordinate (the
+    state box's width) and an input (the input box's) given FeatureSpans; a spread above
+    the floor keeps the data's own deviation; without spans a constant coordinate gets
+    1e-6. Bad spans are named."""
+    from learning.networks import FEATURE_STD_FLOOR, FeatureSpans
+
+    g = torch.Generator().manual_seed(3)
+    n_pts = 400
+    x = torch.stack(
+        [
+            torch.randn(n_pts, generator=g, dtype=torch.float64) * 0.3,  # plain, spread 0.3
+            torch.full((n_pts,), 0.5, dtype=torch.float64),  # plain, constant
+            1e-4 * torch.randn(n_pts, generator=g, dtype=torch.float64),  # angle near 0
+            torch.rand(n_pts, generator=g, dtype=torch.float64) * 6.0 - 3.0,  # angle, wide
+        ],
+        1,
+    )
+    u = torch.stack([1e-5 * torch.randn(n_pts, generator=g, dtype=torch.float64)] * 2, 1)
+    # raw features: x0, x1, cos x2, cos x3, sin x2, sin x3 (then u0, u1 for h_θ)
+    raw = torch.stack(
+        [x[:, 0], x[:, 1], x[:, 2].cos(), x[:, 3].cos(), x[:, 2].sin(), x[:, 3].sin()], 1
+    )
+    own = raw.std(0)
+    angle_floor = 2 * FEATURE_STD_FLOOR
+    assert own[2] < 1e-7 and own[4] < 1e-3 < angle_floor < own[3] and own[5] > 0.5
+    pol = PolicyNet(4, 2, hidden=(8,), angle_indices=(2, 3)).double()
+    pol.fit_normalization(x, u)
+    expected = torch.stack([own[0], torch.tensor(1e-6, dtype=torch.float64)])
+    expected = torch.cat([expected, torch.tensor([angle_floor], dtype=torch.float64), own[3:4]])
+    expected = torch.cat([expected, torch.tensor([angle_floor], dtype=torch.float64), own[5:6]])
+    torch.testing.assert_close(pol.features.std, expected, rtol=1e-12, atol=0)
+    torch.testing.assert_close(pol.features.mean, raw.mean(0), rtol=1e-12, atol=1e-15)
+    spans = FeatureSpans(state=(1.0, 4.0, 6.3, 6.3), input=(2.0, 0.5))
+    h = BarrierNet(4, 2, hidden=(8,), angle_indices=(2, 3)).double()
+    h.fit_normalization(x, u, spans=spans)
+    floor = FEATURE_STD_FLOOR * torch.tensor([1.0, 4.0, 2, 2, 2, 2, 2.0, 0.5], dtype=torch.float64)
+    own_h = torch.cat([raw, u], 1).std(0)
+    torch.testing.assert_close(h.features.std, torch.maximum(own_h, floor), rtol=1e-12, atol=0)
+    assert h.features.std[0] == own_h[0] and h.features.std[1] == floor[1]
+    # a 1e-3 rad change of the quiet angle moves the standardized features by at most
+    # 1e-3 / the angle floor, not by 1e-3 / its own spread
+    x2 = x[:5].clone()
+    x2[:, 2] += 1e-3
+    dz = (pol.features(x2) - pol.features(x[:5])).abs().amax()
+    assert float(dz) <= 1e-3 / angle_floor * (1 + 1e-9)
+    with pytest.raises(ProblemError, match="spans.state must hold 4"):
+        h.fit_normalization(x, u, spans=FeatureSpans(state=(1.0,), input=(2.0, 0.5)))
+    with pytest.raises(ProblemError, match="spans.input must hold 2"):
+        h.fit_normalization(x, u, spans=FeatureSpans(state=(1.0,) * 4, input=(2.0,)))
+
+
 def test_data_generation_deterministic_resumable_and_correct(tmp_path):
     vehicle = Vehicle()
     a = generate_data(tmp_path / "a", vehicle, TINY, seed=3, workers=1, progress=False)
@@ -431,6 +484,16 @@ def test_pipeline_commands_and_load_run(tmp_path, monkeypatch):
     assert run.dynamics(x, u).shape == (4, 3) and run.policy(x).shape == (4, 2)
     assert run.barrier(x, u).shape == (4,) and run.phi(x, u).shape == (4, 2)
     assert run.dt == 0.1 and run.gain == 10.0 and run.system.name == "vehicle"
+    # every network's standardization is floored by the system's box widths
+    from learning.networks import FEATURE_STD_FLOOR
+    from learning.training import feature_spans
+
+    spans = feature_spans(run.system)
+    x_floor = FEATURE_STD_FLOOR * torch.tensor([spans.state[0], spans.state[1], 2.0, 2.0])
+    u_floor = FEATURE_STD_FLOOR * torch.tensor(spans.input)
+    assert bool((run.policy.features.std >= x_floor * (1 - 1e-6)).all())
+    for net in (run.dynamics, run.barrier):
+        assert bool((net.features.std >= torch.cat([x_floor, u_floor]) * (1 - 1e-6)).all())
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["closed_loop"]) >= {
         "learned (closed_form)",

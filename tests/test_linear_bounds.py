@@ -65,6 +65,41 @@ def test_back_substitution_tightens_deep_networks(name: str) -> None:
     assert float(crown.width().median()) < float(forward.width().median()) / 1.5
 
 
+def test_relu_units_below_zero_are_not_back_substituted(monkeypatch) -> None:
+    """A deep ReLU network's value, Jacobian and affine bounds are the same (to rounding)
+    whether every Linear output is back-substituted or, as by default
+    (``relu.settle_where``), only those whose interval reaches 0, which are fewer; and an
+    output read before its layer is used again is settled in full."""
+    fn = DEEP["deep relu mlp"]
+    boxes = _boxes(3, 48, 1.0, seed=9)
+    rows: list[int] = []
+    real = backsub.back_substitute
+
+    def counting(weight, bias, x, depth=backsub.MAX_DEPTH, subset=None):
+        rows.append(weight.shape[0] * len(x.lo) if subset is None else int(subset.sum()))
+        return real(weight, bias, x, depth, subset)
+
+    monkeypatch.setattr(backsub, "back_substitute", counting)
+    part = _bounded(fn, boxes)
+    n_part = sum(rows)
+    rows.clear()
+    monkeypatch.delattr(rules.relu, "settle_where")
+    full = _bounded(fn, boxes)
+    n_full = sum(rows)
+    assert 0 < n_part < 0.95 * n_full
+    for a, b in (
+        (part.lo, full.lo),
+        (part.hi, full.hi),
+        (part.jlo, full.jlo),
+        (part.jhi, full.jhi),
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-15)
+    assert part.pending is None and full.pending is None
+    with backsub.depth(0):
+        forward = _bounded(fn, boxes)
+    assert float(forward.width().median()) > 1.5 * float(part.width().median())
+
+
 def test_depth_is_checked() -> None:
     with pytest.raises(Exception, match="back_substitution"), backsub.depth(-1):
         pass

@@ -3,11 +3,11 @@
 The statement (docs/design.md §7.2) for a cell C ⊂ X × U is one of
 
 * **outside**: ``h < 0`` on all of C (no point of C is in S = {h ≥ 0});
-* **certified**: ``q_ε ≤ v_max · ‖p‖`` at every point of C, where
+* **certified**: ``q_ε ≤ v_max · ‖p‖`` at every point of C ∩ S, where
   ``q_ε = −(∂h/∂x·F + ∂h/∂u·φ + γ(h)) + ε‖∂h/∂x‖`` — so at every point of C ∩ S a
   v with ``‖v‖ ≤ v_max`` satisfies ``pᵀv ≥ q`` for every dynamics within ε of F
   (v = v_max p/‖p‖; where q_ε ≤ 0, v = 0). Proven from sound enclosures
-  (``verification.bounds.bound_icbf``): ``max_C q_ε ≤ v_max · min_C ‖p‖``;
+  (``verification.bounds.bound_icbf``): ``max_{C ∩ S} q_ε ≤ v_max · min_C ‖p‖``;
 * **falsified**: a point z ∈ C with ``h(z) ≥ 0`` and ``q_ε(z) > v_max‖p(z)‖`` (a
   counterexample, evaluated in float64 with autograd, by more than a relative
   1e-9 so rounding cannot make one);
@@ -37,7 +37,7 @@ import torch
 
 from solvers.exceptions import ProblemError
 
-from .bounds import bound_icbf, float64_copy
+from .bounds import bound_icbf, float64_copies
 from .bounds import intervals as iv
 from .bounds.backsub import MAX_DEPTH
 from .certificate import STATUS_NAMES, Certificate
@@ -212,7 +212,8 @@ def classify_cells(
     )
     status = torch.full((len(cells),), UNDECIDED, dtype=torch.long, device=dev)
     outside = b.h[1] < 0
-    proven = (b.q[1] <= rule.v_max * b.p_norm_min) & ~outside
+    # the condition is needed on C ∩ S only, where γ(h) ≥ γ(max(h_lo, 0))
+    proven = (b.q_safe_hi <= rule.v_max * b.p_norm_min) & ~outside
     status[outside] = OUTSIDE
     status[proven] = CERTIFIED
     found = torch.zeros(0, d, dtype=torch.float64, device=dev)
@@ -234,7 +235,7 @@ def classify_cells(
             idx = torch.nonzero(hit)[:, 0]
             found = zz[first[idx], idx]
             status[torch.nonzero(open_)[:, 0][idx]] = FALSIFIED
-    gap = torch.nan_to_num(b.q[1] - rule.v_max * b.p_norm_min, nan=math.inf)
+    gap = torch.nan_to_num(b.q_safe_hi - rule.v_max * b.p_norm_min, nan=math.inf)
     if rule.cap is not None:
         # a capped barrier's cell is also proven once h ≥ c on all of it (h is then the
         # constant c and q = −γ(c)): its distance to that proof, in the units of q
@@ -307,7 +308,7 @@ class CellTask:
 
 def classify_task(task: CellTask) -> tuple[np.ndarray, ...]:
     """``classify_cells`` in a worker (the models rebuilt once per process)."""
-    h, F, phi, _ = loaded_models(task.source, float64_copy)
+    h, F, phi, _ = loaded_models(task.source, float64_copies)
     out = classify_cells((h, F, phi), torch.tensor(task.cells), task.rule, task.seed)
     return tuple(t.numpy() for t in out)
 
@@ -436,7 +437,7 @@ def certify_icbf(
         recipe = model_source(h, F, phi, None, source)
         runner = stack.enter_context(use_executor(executor))
     else:
-        models = tuple(_on(float64_copy(f), dev) for f in (h, F, phi))
+        models = tuple(_on(f, dev) for f in float64_copies((h, F, phi)))
 
     done_boxes: list[torch.Tensor] = []
     done_status: list[torch.Tensor] = []

@@ -154,7 +154,7 @@ class Certificate:
     def statement(self) -> str:
         eps = f" + {self.model_error:g}·‖∂h/∂x‖" if self.model_error else ""
         return (
-            "for every (x, u) in a certified cell: q(x, u)"
+            "for every (x, u) in a certified cell with h(x, u) >= 0: q(x, u)"
             f"{eps} <= v_max ||p(x, u)|| with v_max = {self.v_max:g}, "
             "p = dh/du, q = -(dh/dx F + dh/du phi + gamma(h)); so wherever h >= 0 some v "
             "with ||v|| <= v_max satisfies p.v >= q"

@@ -63,12 +63,13 @@ _LOADED: dict[str, Any] = {}
 
 
 def loaded_models(source: ModelSource, convert: Callable[[Any], Any] | None = None) -> Any:
-    """``source.load()``, each model passed through ``convert`` when given, cached per process."""
+    """``source.load()``, cached per process; ``convert``, when given, maps the triple
+    ``(h, F, phi)`` to the triple used (``verification.bounds.float64_copies``)."""
     key = f"{source.key}:{getattr(convert, '__qualname__', None)}"
     if key not in _LOADED:
         _LOADED.clear()
         h, F, phi, safe = source.load()
         if convert is not None:
-            h, F, phi = convert(h), convert(F), convert(phi)
+            h, F, phi = convert((h, F, phi))
         _LOADED[key] = (h, F, phi, safe)
     return _LOADED[key]

@@ -10,7 +10,7 @@ the method and its guarantees.
 
 from __future__ import annotations
 
-from .condition import CellBounds, bound_icbf, float64_copy, idot
+from .condition import CellBounds, bound_icbf, float64_copies, float64_copy, idot
 from .jet import Decision, Jet, UnsupportedOperation
 from .rules import register_rules
 
@@ -22,6 +22,7 @@ __all__ = [
     "Jet",
     "UnsupportedOperation",
     "bound_icbf",
+    "float64_copies",
     "float64_copy",
     "idot",
     "register_rules",

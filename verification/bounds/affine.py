@@ -267,11 +267,12 @@ def _linear(out: Any, x: Any, weight: Any, bias: Any = None) -> Affine | None:
     from . import backsub  # (backsub builds on this module)
 
     bias_t = _const(bias, fx.blo) if bias is not None else None
-    crown = backsub.back_substitute(w, bias_t, x, backsub.current_depth())
     out.link = backsub.LinearLink(w, bias_t, x)
-    if crown is None:
-        return forward
-    return backsub.tighter(forward, _clean(crown), rad)
+    links = backsub.current_depth()
+    if getattr(x, "link", None) is not None and links >= 1:
+        # back-substituted when the result is next used (backsub.settle)
+        out.pending = backsub.Pending(w, bias_t, x, links)
+    return forward
 
 
 def _matmul(out: Any, a: Any, b: Any) -> Affine | None:

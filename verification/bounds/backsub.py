@@ -22,6 +22,16 @@ y in z; it is compared side by side with the forward bound and the tighter is ke
 Links: a Linear rule leaves ``LinearLink(W, b, x)`` on its result, an activation rule
 ``ActivationLink(s⁻, t⁻, s⁺, t⁺, x)``; ``back_substitute`` follows them.
 
+When: a Linear rule leaves its back-substitution ``Pending`` on its result, and the
+next rule that takes that result as an argument ``settle``s it first (as does reading
+its interval outside a rule): every output, or only those the rule's ``settle_where``
+names. A ReLU names the outputs whose interval reaches 0: a unit whose forward interval
+is below 0 is exactly 0, with derivative, relaxation and affine bounds 0, whatever
+tighter interval back-substitution would give it, so a ReLU network's bounds are those
+of back-substituting every unit (up to the rounding terms), without the units that are
+off on the box. (Settling only the units whose interval holds 0 would not do: the
+active units' intervals carry the next layer's interval propagation.)
+
 Rounding: Λ and β are float64 results of products and sums; at each step the error of
 the step (``γ_k`` times the product of magnitudes, Higham §3.1) is bounded with
 matrix–vector products of |Λ| against the magnitude of the quantity it multiplies, and
@@ -35,7 +45,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -43,15 +53,17 @@ import torch
 from solvers.exceptions import ProblemError
 
 from . import intervals as iv
-from .affine import Affine, concretize
+from .affine import Affine, _clean, concretize
 
 __all__ = [
     "ActivationLink",
     "LinearLink",
     "MAX_DEPTH",
+    "Pending",
     "back_substitute",
     "current_depth",
     "depth",
+    "settle",
     "tighter",
 ]
 
@@ -101,16 +113,11 @@ class ActivationLink:
 
 
 def _one_side(
-    w: torch.Tensor, bias: torch.Tensor | None, x: Any, lower: bool, depth: int
+    lam: torch.Tensor, beta: torch.Tensor, x: Any, lower: bool, depth: int
 ) -> Affine | None:
-    """One side of the bound of ``x Wᵀ + b``: back-substituted through at most ``depth``
-    links, finished with the affine bounds of the quantity reached; None without them."""
-    n = x.lo.shape[0]
-    lam = w.expand(n, *w.shape)  # (N, o, k)
-    if bias is not None:
-        beta = bias.expand(n, -1).clone()
-    else:
-        beta = torch.zeros(n, w.shape[0], dtype=w.dtype, device=w.device)
+    """One side of the bound of ``Λ x + β`` per box (Λ (N, o, k), β (N, o): a Linear
+    layer's rows, ``x`` its input): back-substituted through at most ``depth`` links,
+    finished with the affine bounds of the quantity reached; None without them."""
     err = torch.zeros_like(beta)
     node = x
     for _ in range(depth):
@@ -189,71 +196,141 @@ is about twice as slow, one box at a time slower still, by Python's overhead).""
 
 
 class _Slice:
-    """Boxes i:j of a chain of bounded values (their intervals, forms and links), lazily."""
+    """Some boxes (a slice or an index tensor) of a chain of bounded values (their
+    intervals, forms and links), lazily."""
 
-    def __init__(self, node: Any, i: int, j: int) -> None:
-        self._node, self._i, self._j = node, i, j
+    def __init__(self, node: Any, sel: Any) -> None:
+        self._node, self._sel = node, sel
 
     @property
     def lo(self) -> torch.Tensor:
-        return self._node.lo[self._i : self._j]
+        return self._node.lo[self._sel]
 
     @property
     def hi(self) -> torch.Tensor:
-        return self._node.hi[self._i : self._j]
+        return self._node.hi[self._sel]
 
     @property
     def rad(self) -> Any:
         r = getattr(self._node, "rad", None)
-        return None if r is None else r[self._i : self._j]
+        return None if r is None else r[self._sel]
 
     @property
     def forms(self) -> Any:
         f = getattr(self._node, "forms", None)
         if f is None:
             return None
-        i, j = self._i, self._j
-        return Affine(f.alo[i:j], f.blo[i:j], f.ahi[i:j], f.bhi[i:j])
+        k = self._sel
+        return Affine(f.alo[k], f.blo[k], f.ahi[k], f.bhi[k])
 
     @property
     def link(self) -> Any:
         link = getattr(self._node, "link", None)
-        i, j = self._i, self._j
+        k = self._sel
         if isinstance(link, ActivationLink):
             return ActivationLink(
-                link.slo[i:j],
-                link.tlo[i:j],
-                link.shi[i:j],
-                link.thi[i:j],
-                _Slice(link.parent, i, j),
+                link.slo[k], link.tlo[k], link.shi[k], link.thi[k], _Slice(link.parent, k)
             )
         if isinstance(link, LinearLink):
-            return LinearLink(link.weight, link.bias, _Slice(link.parent, i, j))
+            return LinearLink(link.weight, link.bias, _Slice(link.parent, k))
         return None
+
+
+def _both_sides(lam: torch.Tensor, beta: torch.Tensor, view: Any, depth: int) -> Affine | None:
+    lo = _one_side(lam, beta, view, lower=True, depth=depth)
+    hi = _one_side(lam, beta, view, lower=False, depth=depth)
+    if lo is None or hi is None:
+        return None
+    return Affine(lo.alo, lo.blo, hi.ahi, hi.bhi)
 
 
 def back_substitute(
-    weight: torch.Tensor, bias: torch.Tensor | None, x: Any, depth: int = MAX_DEPTH
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    x: Any,
+    depth: int = MAX_DEPTH,
+    rows: torch.Tensor | None = None,
 ) -> Affine | None:
     """Affine bounds in the base variables of ``x Wᵀ + b`` (N, o) by back-substitution
-    through at most ``depth`` of x's links; None where x has none."""
+    through at most ``depth`` of x's links; None where x has none. With ``rows`` (N, o)
+    bool, only those outputs are back-substituted; the others are vacuous (slope 0,
+    offsets ∓∞)."""
     if getattr(x, "link", None) is None or depth < 1:
         return None
     n = x.lo.shape[0]
-    step = max(1, CHUNK // max(1, weight.shape[0] * weight.shape[1]))
-    parts = []
-    for i in range(0, n, step):
-        view = _Slice(x, i, i + step)
-        lo = _one_side(weight, bias, view, lower=True, depth=depth)
-        hi = _one_side(weight, bias, view, lower=False, depth=depth)
-        if lo is None or hi is None:
+    o, k = weight.shape
+    b = bias if bias is not None else torch.zeros(o, dtype=weight.dtype, device=weight.device)
+    if rows is None:
+        step = max(1, CHUNK // max(1, o * k))
+        parts = []
+        for i in range(0, n, step):
+            view = _Slice(x, slice(i, i + step))
+            m = len(view.lo)
+            part = _both_sides(weight.expand(m, o, k), b.expand(m, o).clone(), view, depth)
+            if part is None:
+                return None
+            parts.append(part)
+        if len(parts) == 1:
+            return parts[0]
+        return Affine(
+            *(torch.cat([getattr(p, f) for p in parts]) for f in ("alo", "blo", "ahi", "bhi"))
+        )
+    # the selected outputs of each box first, padded with its first one: (B, width)
+    boxes = torch.nonzero(rows.any(1))[:, 0]
+    d = x.rad.shape[-1]
+    inf = torch.full((n, o), torch.inf, dtype=weight.dtype, device=weight.device)
+    zero = torch.zeros(n, o, d, dtype=weight.dtype, device=weight.device)
+    out = Affine(zero, -inf, zero.clone(), inf.clone())
+    if not len(boxes):
+        return out
+    chosen = rows[boxes]
+    count = chosen.sum(1)
+    width = int(count.max())
+    order = torch.argsort((~chosen).to(torch.int8), dim=1, stable=True)[:, :width]
+    valid = torch.arange(width, device=rows.device)[None, :] < count[:, None]
+    idx = torch.where(valid, order, order[:, :1])
+    step = max(1, CHUNK // max(1, width * k))
+    for i in range(0, len(boxes), step):
+        sel, at = boxes[i : i + step], idx[i : i + step]
+        part = _both_sides(weight[at], b[at], _Slice(x, sel), depth)
+        if part is None:
             return None
-        parts.append(Affine(lo.alo, lo.blo, hi.ahi, hi.bhi))
-    if len(parts) == 1:
-        return parts[0]
-    return Affine(
-        *(torch.cat([getattr(p, f) for p in parts]) for f in ("alo", "blo", "ahi", "bhi"))
-    )
+        for field in ("alo", "blo", "ahi", "bhi"):
+            getattr(out, field)[sel[:, None], at] = getattr(part, field)
+    return out
+
+
+@dataclass(frozen=True)
+class Pending:
+    """The back-substitution of a Linear layer's result ``x Wᵀ + b``, not yet done:
+    ``done`` (N, o) marks the outputs already settled (None: none)."""
+
+    weight: torch.Tensor
+    bias: torch.Tensor | None
+    x: Any
+    depth: int
+    done: torch.Tensor | None = None
+
+
+def settle(y: Any, rows: torch.Tensor | None = None) -> None:
+    """Back-substitute y's pending outputs (all, or those of ``rows`` (N, o) bool) and
+    tighten its forms and interval with the result, in place (see the module doc)."""
+    p = getattr(y, "pending", None)
+    if p is None:
+        return
+    need = torch.ones_like(y.lo, dtype=torch.bool) if rows is None else rows.clone()
+    if p.done is not None:
+        need &= ~p.done
+    if bool(need.any()):
+        subset = None if rows is None and p.done is None else need
+        crown = back_substitute(p.weight, p.bias, p.x, p.depth, subset)
+        if crown is not None:
+            forms = tighter(y.forms, _clean(crown), y.rad)
+            flo, fhi = concretize(forms, y.rad)
+            y.forms = forms
+            y.lo, y.hi = torch.maximum(y.lo, flo), torch.minimum(y.hi, fhi)
+    done = need if p.done is None else (p.done | need)
+    y.pending = None if rows is None or bool(done.all()) else replace(p, done=done)
 
 
 def tighter(a: Affine, b: Affine, rad: torch.Tensor) -> Affine:

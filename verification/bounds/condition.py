@@ -6,7 +6,8 @@ enclosures, valid at every point of B, of::
     h(x, u),   a = ∂h/∂x (n),   p = ∂h/∂u (m),   F(x, u) (n),   φ(x, u) (m),   γ(h),
     q = −(a·F + p·φ + γ(h)),    and with model error ε:   q_ε = q + ε ‖a‖₂
 
-(q_ε is the worst case of ``−a·(F + δ) − …`` over ‖δ‖₂ ≤ ε). Values come from
+(q_ε is the worst case of ``−a·(F + δ) − …`` over ‖δ‖₂ ≤ ε), and an upper bound of q_ε
+over the points of B where h ≥ 0 (``CellBounds.q_safe_hi``). Values come from
 interval propagation (``Jet``), where every operation's result is also tightened
 by the mean-value form ``y(B) ⊂ [y(c)] + [J](B)·(B − c)``, c the box centre, with
 ``[y(c)]`` enclosed alongside, and by affine bounds in (x, u) carried forward and
@@ -34,7 +35,7 @@ from .backsub import MAX_DEPTH, depth
 from .jet import Jet, UnsupportedOperation
 from .rules import register_rules
 
-__all__ = ["CellBounds", "bound_icbf", "float64_copy", "idot"]
+__all__ = ["CellBounds", "bound_icbf", "float64_copies", "float64_copy", "idot"]
 
 Pair = tuple[torch.Tensor, torch.Tensor]
 
@@ -53,10 +54,15 @@ class CellBounds:
         (−∞, ∞) on the cells where h is constant (a zero Jacobian enclosure), whose q
         needs neither F nor φ, and on those ``dynamics_on`` leaves out.
     phi : (N, m)
-        As F.
+        As F. A φ that holds this F as its ``dynamics`` and offers ``with_flow(x, u, f)``
+        (φ given f = F(x, u): ``learning.phi.LearnedPhi``) is bounded from F's enclosure.
     gamma_h : (N,)
     q : (N,)
         Including the model-error term ε‖∂h/∂x‖ in its upper end.
+    q_safe_hi : (N,)
+        An upper bound of q_ε over the box's points where h ≥ 0 (−∞ where h < 0 on all
+        of it): there γ(h) ≥ γ(max(h_lo, 0)), so on a box that straddles ∂S the part
+        outside S, where γ(h) < 0 raises q, does not count.
     p_norm_min : tensor (N,)
         A lower bound of ‖p‖₂ over the box.
     dh_dx_norm_max : tensor (N,)
@@ -72,6 +78,7 @@ class CellBounds:
     q: Pair
     p_norm_min: torch.Tensor
     dh_dx_norm_max: torch.Tensor
+    q_safe_hi: torch.Tensor
 
 
 def float64_copy(fn: Any) -> Any:
@@ -80,6 +87,13 @@ def float64_copy(fn: Any) -> Any:
     if isinstance(fn, torch.nn.Module):
         return copy.deepcopy(fn).double().eval()
     return fn
+
+
+def float64_copies(fns: tuple[Any, ...]) -> tuple[Any, ...]:
+    """``float64_copy`` of each of ``fns``, copied together: a module they share (the F
+    that a learned φ holds as its ``dynamics``, say) stays one module in the copies."""
+    copies = copy.deepcopy(tuple(fns))
+    return tuple(f.double().eval() if isinstance(f, torch.nn.Module) else f for f in copies)
 
 
 def idot(alo: torch.Tensor, ahi: torch.Tensor, blo: torch.Tensor, bhi: torch.Tensor) -> Pair:
@@ -96,6 +110,7 @@ def _scalar(y: Any, n_boxes: int, name: str) -> Jet:
             f"{name} did not return a bounded value (it returned {type(y).__name__}): it must "
             "compute its output from its inputs with torch operations"
         )
+    y.settle()
     if y.lo.dim() == 2 and y.lo.shape[1] == 1:
         y = y[:, 0]
     if tuple(y.lo.shape) != (n_boxes,):
@@ -106,6 +121,7 @@ def _scalar(y: Any, n_boxes: int, name: str) -> Jet:
 def _rows(y: Any, n_boxes: int, width: int, name: str) -> Jet:
     if not isinstance(y, Jet):
         raise UnsupportedOperation(f"{name} did not return a bounded value")
+    y.settle()
     if tuple(y.lo.shape) != (n_boxes, width):
         raise ProblemError(f"{name} must return shape (N, {width}), got {tuple(y.lo.shape)}")
     return y
@@ -145,7 +161,13 @@ def _dynamics_bounds(
         u = Jet.variables(sub_lo[:, n:], sub_hi[:, n:], n, d)
         Jet.with_radius([x, u], d)
         Fj = _rows(F(x, u), len(rows), n, "F(x, u)")
-        phij = _rows(phi(x, u), len(rows), m, "phi(x, u)")
+        with_flow = getattr(phi, "with_flow", None)
+        if getattr(phi, "dynamics", None) is F and callable(with_flow):
+            # φ(x, u) = φ̃(x, u, F(x, u)) with this very F: reuse its enclosure instead
+            # of bounding F a second time inside φ
+            phij = _rows(with_flow(x, u, Fj), len(rows), m, "phi(x, u)")
+        else:
+            phij = _rows(phi(x, u), len(rows), m, "phi(x, u)")
         F_lo[rows], F_hi[rows] = Fj.lo, Fj.hi
         phi_lo[rows], phi_hi[rows] = phij.lo, phij.hi
     return (F_lo, F_hi), (phi_lo, phi_hi)
@@ -220,11 +242,16 @@ def bound_icbf(
         lie_lo[rest], lie_hi[rest] = aF[0] + pphi[0], aF[1] + pphi[1]
     s_lo, s_hi = iv.widen(lie_lo + g[0], lie_hi + g[1])
     q_lo, q_hi = -s_hi, -s_lo
+    # on the box's points in S: h ∈ [max(h_lo, 0), h_hi], so γ(h) ≥ γ(max(h_lo, 0))
+    g_safe = _gamma_bounds(gamma, (h_b[0].clamp(min=0.0), h_b[1].clamp(min=0.0)))
+    q_safe_hi = -iv.widen(lie_lo + g_safe[0], lie_hi + g_safe[1])[0]
     a_norm = torch.sqrt((iv.magnitude(*a) ** 2).sum(-1)) * (1 + 8 * iv.UNIT_ROUNDOFF)
     p_norm = torch.sqrt((iv.mignitude(*p) ** 2).sum(-1)) * (1 - 8 * iv.UNIT_ROUNDOFF)
     if model_error:
         q_hi = q_hi + float(model_error) * a_norm
         q_lo, q_hi = iv.widen(q_lo, q_hi)
+        q_safe_hi = iv.widen(q_safe_hi, q_safe_hi + float(model_error) * a_norm)[1]
+    q_safe_hi = torch.where(h_b[1] < 0, -math.inf, torch.minimum(q_safe_hi, q_hi))
     return CellBounds(
         h=h_b,
         dh_dx=a,
@@ -235,4 +262,5 @@ def bound_icbf(
         q=(q_lo, q_hi),
         p_norm_min=p_norm,
         dh_dx_norm_max=a_norm,
+        q_safe_hi=q_safe_hi,
     )

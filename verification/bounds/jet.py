@@ -38,7 +38,7 @@ import torch
 
 from solvers.exceptions import ProblemError
 
-from . import affine
+from . import affine, backsub
 from . import intervals as iv
 from .affine import Affine
 
@@ -81,7 +81,7 @@ class Jet:
     jlo, jhi : float64 tensors, shape (N, ..., d), or None (the Jacobian is not tracked)
     """
 
-    __slots__ = ("lo", "hi", "jlo", "jhi", "centre", "rad", "forms", "link")
+    __slots__ = ("_lo", "_hi", "jlo", "jhi", "centre", "rad", "forms", "link", "pending")
 
     def __init__(
         self,
@@ -90,7 +90,8 @@ class Jet:
         jlo: torch.Tensor | None = None,
         jhi: torch.Tensor | None = None,
     ) -> None:
-        self.lo, self.hi, self.jlo, self.jhi = lo, hi, jlo, jhi
+        self.pending: Any = None
+        self._lo, self._hi, self.jlo, self.jhi = lo, hi, jlo, jhi
         # The same quantity at the boxes' centres (a value-only Jet) and the boxes' radii
         # (N, d): with them every operation's result is also bounded by the mean-value form.
         self.centre: Jet | None = None
@@ -99,6 +100,35 @@ class Jet:
         self.forms: Affine | None = None
         # How the value came from one other (verification.bounds.backsub), or None
         self.link: Any = None
+
+    # -- the interval: read outside a rule, a Linear layer's result is settled first
+    # (its back-substitution done, verification.bounds.backsub.settle); rules read it
+    # as it stands, after apply_rule settled what the rule needs
+    @property
+    def lo(self) -> torch.Tensor:
+        if self.pending is not None and not _IN_RULES[0]:
+            _settle_all(self)
+        return self._lo
+
+    @lo.setter
+    def lo(self, value: torch.Tensor) -> None:
+        self._lo = value
+
+    @property
+    def hi(self) -> torch.Tensor:
+        if self.pending is not None and not _IN_RULES[0]:
+            _settle_all(self)
+        return self._hi
+
+    @hi.setter
+    def hi(self, value: torch.Tensor) -> None:
+        self._hi = value
+
+    def settle(self) -> Jet:
+        """Do a pending back-substitution now (``backsub.settle``); returns self."""
+        if self.pending is not None:
+            _settle_all(self)
+        return self
 
     # -- construction -------------------------------------------------------------
     @staticmethod
@@ -272,11 +302,15 @@ class Jet:
         (value only). The first output keeps the chain rule to the base variables
         when self tracks a Jacobian.
         """
+        self.settle()
         n, k = self.lo.shape
         own = Jet.variables(self.lo, self.hi, 0, k)
         y = fn(own)
         if not isinstance(y, Jet) or y.jlo is None or y.jhi is None:
             raise UnsupportedOperation("jvp: fn must return a bounded value with its Jacobian")
+        y.settle()
+        if isinstance(tangent, Jet):
+            tangent.settle()
         t = tangent if isinstance(tangent, Jet) else Jet(tangent, tangent)
         plo, phi = iv.imul(y.jlo, y.jhi, t.lo[:, None, :], t.hi[:, None, :])
         k_terms = k
@@ -312,16 +346,42 @@ def _centres(args: Any) -> Any:
     return out
 
 
+_IN_RULES = [0]
+"""How many ``apply_rule`` calls are running (bounds run in one thread per process)."""
+
+
+def _settle_all(y: Jet) -> None:
+    _IN_RULES[0] += 1
+    try:
+        backsub.settle(y)
+    finally:
+        _IN_RULES[0] -= 1
+
+
 def apply_rule(rule: Callable[..., Any], args: tuple, kwargs: dict) -> Any:
     """Run one rule and, where its bounded arguments carry their centre values and the
     boxes' radii, also on the centres, intersecting the result with the mean-value form
     ``[y(c)] + [J]·[−r, r]`` (sound for the Lipschitz functions the rules cover; a rule
     marked ``jump`` widens it by that bound of its discontinuity) and with the
-    concretization of its affine bounds (``verification.bounds.affine``)."""
+    concretization of its affine bounds (``verification.bounds.affine``). Arguments with a
+    pending back-substitution are settled first: all their outputs, or those the rule's
+    ``settle_where`` names."""
+    _IN_RULES[0] += 1
+    try:
+        return _apply_rule(rule, args, kwargs)
+    finally:
+        _IN_RULES[0] -= 1
+
+
+def _apply_rule(rule: Callable[..., Any], args: tuple, kwargs: dict) -> Any:
+    jets = _jets_in(args)
+    where = getattr(rule, "settle_where", None)
+    for j in jets:
+        if j.pending is not None:
+            backsub.settle(j, None if where is None else where(j))
     out = rule(*args, **kwargs)
     if not isinstance(out, Jet) or out.jlo is None or out.jhi is None:
         return out
-    jets = _jets_in(args)
     if not jets or any(j.centre is None for j in jets):
         return out
     rad = next((j.rad for j in jets if j.rad is not None), None)
@@ -349,4 +409,5 @@ def apply_rule(rule: Callable[..., Any], args: tuple, kwargs: dict) -> Any:
     flo, fhi = affine.concretize(forms, rad)
     best = Jet(torch.maximum(tight.lo, flo), torch.minimum(tight.hi, fhi), out.jlo, out.jhi)
     best.centre, best.rad, best.forms, best.link = centre, rad, forms, tight.link
+    best.pending = tight.pending
     return best

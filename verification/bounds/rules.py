@@ -285,6 +285,16 @@ def relu(x: Jet, inplace: bool = False) -> Jet:
     return Jet(lo, hi, jlo, jhi)
 
 
+def _not_off(x: Jet) -> torch.Tensor:
+    return x.hi >= 0
+
+
+# a unit whose interval is below 0 is exactly 0 with derivative 0, whatever tighter
+# interval back-substitution would give it: its argument's back-substitution is needed
+# only where the interval reaches 0 (backsub.settle)
+relu.settle_where = _not_off  # type: ignore[attr-defined]
+
+
 def tanh(x: Jet) -> Jet:
     tl, th = torch.tanh(x.lo), torch.tanh(x.hi)
     lo, hi = iv.widen(tl, th)
