@@ -175,22 +175,24 @@ class _Features(nn.Module):
         first = len(self.plain)
         rng[first : first + 2 * len(self.angle_indices)] = 2.0
         if spans is not None:
-            state = torch.as_tensor(spans.state, dtype=z.dtype, device=z.device)
-            if state.shape != (self.state_dim,):
-                raise ProblemError(
-                    f"spans.state must hold {self.state_dim} widths, got {tuple(state.shape)}"
-                )
-            rng[:first] = state.index_select(0, self.plain)
+            rng[:first] = _widths("state", spans.state, self.state_dim, z).index_select(
+                0, self.plain
+            )
             if u is not None:
-                inp = torch.as_tensor(spans.input, dtype=z.dtype, device=z.device)
-                if inp.shape != (self.input_dim,):
-                    raise ProblemError(
-                        f"spans.input must hold {self.input_dim} widths, got {tuple(inp.shape)}"
-                    )
-                rng[first + 2 * len(self.angle_indices) :] = inp
+                rng[first + 2 * len(self.angle_indices) :] = _widths(
+                    "input", spans.input, self.input_dim, z
+                )
         floor = torch.clamp(FEATURE_STD_FLOOR * rng, min=1e-6)
         self.mean.copy_(z.mean(0))
         self.std.copy_(torch.maximum(z.std(0), floor))
+
+
+def _widths(name: str, widths: tuple[float, ...], size: int, like: torch.Tensor) -> torch.Tensor:
+    """``FeatureSpans.<name>`` as a tensor like ``like`` (size,); ``ProblemError`` otherwise."""
+    t = torch.as_tensor(widths, dtype=like.dtype, device=like.device)
+    if t.shape != (size,):
+        raise ProblemError(f"spans.{name} must hold {size} widths, got {tuple(t.shape)}")
+    return t
 
 
 def _check_batch(name: str, t: torch.Tensor, dim: int) -> None:

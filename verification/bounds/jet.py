@@ -104,25 +104,13 @@ class Jet:
     # -- the interval: read outside a rule, a Linear layer's result is settled first
     # (its back-substitution done, verification.bounds.backsub.settle); rules read it
     # as it stands, after apply_rule settled what the rule needs
-    @property
-    def lo(self) -> torch.Tensor:
+    lo = property(lambda self: self._settled()._lo, lambda self, v: setattr(self, "_lo", v))
+    hi = property(lambda self: self._settled()._hi, lambda self, v: setattr(self, "_hi", v))
+
+    def _settled(self) -> Jet:
         if self.pending is not None and not _IN_RULES[0]:
             _settle_all(self)
-        return self._lo
-
-    @lo.setter
-    def lo(self, value: torch.Tensor) -> None:
-        self._lo = value
-
-    @property
-    def hi(self) -> torch.Tensor:
-        if self.pending is not None and not _IN_RULES[0]:
-            _settle_all(self)
-        return self._hi
-
-    @hi.setter
-    def hi(self, value: torch.Tensor) -> None:
-        self._hi = value
+        return self
 
     def settle(self) -> Jet:
         """Do a pending back-substitution now (``backsub.settle``); returns self."""
